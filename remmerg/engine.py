@@ -44,6 +44,7 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from .acceptance import Verdict, best_rival, guard, judge
 from .engine_params import EngineParams, merge_count
 from .errors import WireFormatError
 from .evalim import EvalResult, PairEvaluator
@@ -52,7 +53,6 @@ from .features import refine
 from .grid import OccupancyGrid
 from .merger import LocalMerger, get_merger
 from .render import render_global
-from .rivals import probe_rival
 from .transform import Rigid2D
 from .tree import (
     DELETED,
@@ -337,66 +337,20 @@ class Engine:
             emit(self._event("fail", left=left, right=right, threshold=thr, merger=res.merger,
                              reason=res.reason or "no candidate"))
             return False
-        rival = self._rival(left, [(c.transform, c.score) for c in res.candidates])
-        if best.score >= thr and self.params.ambiguity > 0:
+        rule = self.params.accept_rule(thr)
+        extra: list[tuple[Rigid2D, float, int]] = []
+        if best.score >= thr and rule.ambiguity > 0:
             won = best.merger or res.merger or self.merger.name
-            extra = [self._probe(left, right, best.transform, best.score)
-                     if self.params.probe_rivals else None]
-            extra += [self._ask(name, left, right, rejected, best.transform)
-                      for name in self.params.rival_mergers if name != won]
-            rival = max((r for r in [rival, *extra] if r is not None), default=None)
+            for name in self.params.rival_mergers:
+                if name != won:
+                    extra += [(c.transform, c.score, c.overlap_cells) for c in get_merger(name)
+                              .propose(self.render(left), self.render(right), rejected,
+                                       self._options).candidates]
+        verdict = judge(self.render(left), self.render(right), res, rule,
+                        evaluate=self._evaluator(left, right).evaluate, extra=extra,
+                        cell=self._cell(left))
         return self._decide(left, right, best.transform, best.score, thr,
-                            best.merger or res.merger or self.merger.name, "", emit,
-                            (rival, best.overlap_cells))
-
-    def _rival(self, left: str, scored: list[tuple[Rigid2D, float]],
-               best: Rigid2D | None = None) -> float | None:
-        """Score of the best candidate that is a different placement from ``best``
-        (default: the top-scoring one) by more than ``rival_cells`` cells or
-        ``rival_degrees``, if any."""
-        if len(scored) < 2:
-            return None
-        if best is None:
-            best = max(scored, key=lambda c: c[1])[0]
-        dist = self.params.rival_cells * self._cell(left)
-        angle = math.radians(self.params.rival_degrees)
-        others = [s for t, s in scored if not t.close_to(best, dist=dist, angle=angle)]
-        return max(others) if others else None
-
-    def _probe(self, left: str, right: str, t: Rigid2D, score: float) -> float | None:
-        """Score of the best probed rival of ``t`` (half-turn about the overlap,
-        shifts by the left map's repeat periods; :mod:`remmerg.rivals`): the rivals
-        a merger returning one consensus placement never scores."""
-        a, b = self.render(left), self.render(right)
-        dist = self.params.rival_cells * self._cell(left)
-        angle = math.radians(self.params.rival_degrees)
-        found = probe_rival(
-            self._evaluator(left, right).evaluate, a, b, t, periods=self.params.probe_periods,
-            min_dist=dist,
-            distinct=lambda q, r: not q.close_to(t, dist=dist, angle=angle)
-            and self._overlaps(left, right, r.overlap_cells),
-            floor=score - self.params.ambiguity - 0.1,
-            refine=lambda ev, start: refine(ev, start, self._cell(left),
-                                            steps=((2.0, 1.0), (1.0, 0.5)), max_moves=4))
-        return None if found is None else found[0]
-
-    def _ask(self, name: str, left: str, right: str, rejected: list[Rigid2D],
-             t: Rigid2D) -> float | None:
-        """Best score, among another merger's candidates, of a placement distinct
-        from ``t``: the second opinion a one-placement merger cannot give."""
-        res = get_merger(name).propose(self.render(left), self.render(right), rejected,
-                                       self._options)
-        scored = [(c.transform, c.score) for c in res.candidates
-                  if self._overlaps(left, right, c.overlap_cells)]
-        return self._rival(left, [(t, 1.0), *scored], t)
-
-    def _overlaps(self, left: str, right: str, overlap: int) -> bool:
-        """Whether a probe or second-opinion placement sharing ``overlap`` known cells
-        counts as a rival (``rival_overlap`` of the smaller map; 0: any that scores)."""
-        if self.params.rival_overlap <= 0:
-            return True
-        smaller = min(self.render(left).known_count(), self.render(right).known_count())
-        return overlap >= self.params.rival_overlap * smaller
+                            best.merger or res.merger or self.merger.name, "", emit, verdict)
 
     def _attempt_component(self, x: str, y: str, sub: str, sig: str,
                            emit: Callable[[Event], None]) -> bool:
@@ -429,41 +383,31 @@ class Engine:
                              reason=f"{note}: {res.reason or 'no new placement passes'}"))
             return False
         best = max(eligible, key=lambda p: p[1])
-        rival = self._rival(y, [(p[0], p[1]) for p in placed], best[0])
+        rule = self.params.accept_rule(thr)
+        dist, angle = self.params.rival_cells * self._cell(y), math.radians(rule.rival_degrees)
+        rival = best_rival([(p[0], p[1]) for p in placed], best[0], dist=dist, angle=angle)
+        smaller = max(1, min(self.render(y).known_count(), self.render(x).known_count()))
+        more, refusal = guard(best[1], rival, best[2] / smaller, rule) if rule.guarded else ("", "")
+        verdict = Verdict(not refusal and best[1] >= thr, best[1], thr, rival, best[2] / smaller,
+                          refusal, more)
         return self._decide(y, x, best[0], best[1], thr,
-                            f"{res.merger or self.merger.name}+component", note, emit,
-                            (rival, best[2]))
+                            f"{res.merger or self.merger.name}+component", note, emit, verdict)
 
     def _tolerance(self, item: str) -> tuple[float, float]:
         return self.params.reject_cells * self._cell(item), math.radians(self.params.reject_degrees)
 
-    def _guard(self, left: str, right: str, score: float, rival: float | None,
-               overlap: int) -> tuple[str, str]:
-        """(note, refusal): why a candidate at or above the threshold is still not
-        accepted -- a distinct rival placement scores nearly as well (ambiguous), or
-        the maps share too little of the smaller one -- else an empty refusal."""
-        note = "" if rival is None else f"best distinct rival {rival:.3f}"
-        if rival is not None and rival > score - self.params.ambiguity:
-            return note, f"ambiguous: {note} within {self.params.ambiguity:.3f}"
-        if self.params.accept_overlap > 0:
-            smaller = min(self.render(left).known_count(), self.render(right).known_count())
-            frac = overlap / max(smaller, 1)
-            note += f"{'; ' if note else ''}overlap {100 * frac:.0f}% of the smaller map"
-            if frac < self.params.accept_overlap:
-                return note, f"{note} < {100 * self.params.accept_overlap:.0f}%"
-        return note, ""
-
     def _decide(self, left: str, right: str, transform: Rigid2D, score: float, thr: float,
                 merger: str, note: str, emit: Callable[[Event], None],
-                evidence: tuple[float | None, int] | None = None) -> bool:
+                verdict: Verdict | None = None) -> bool:
         """Accept, reject, or leave (refused by a guard, or matching a rejection)
         the best candidate of an attempt."""
-        if evidence is not None and score >= thr:
-            more, refusal = self._guard(left, right, score, *evidence)
+        if verdict is not None and score >= thr:
+            more = verdict.note
             note = f"{note}; {more}" if note and more else (note or more)
-            if refusal:
+            if verdict.refusal:
                 emit(self._event("fail", left=left, right=right, transform=transform,
-                                 score=score, threshold=thr, merger=merger, reason=refusal))
+                                 score=score, threshold=thr, merger=merger,
+                                 reason=verdict.refusal))
                 return False
         if score <= 0.0:
             # EvaLIM is exactly 0 only when no candidate shared enough known cells:

@@ -9,6 +9,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from .acceptance import AcceptRule
 from .evalim import (
     DEFAULT_D_MAX,
     DEFAULT_MIN_OVERLAP,
@@ -105,6 +106,13 @@ class EngineParams:
         if not self.adaptive or k <= 2:
             return self.threshold
         return max(0.0, self.threshold - self.adaptive_step * (k - 2))
+
+    def accept_rule(self, threshold: float) -> AcceptRule:
+        """The acceptance rule (:mod:`remmerg.acceptance`) at ``threshold``."""
+        return AcceptRule(threshold=threshold, ambiguity=self.ambiguity,
+                          accept_overlap=self.accept_overlap, probe_rivals=self.probe_rivals,
+                          probe_periods=self.probe_periods, rival_cells=self.rival_cells,
+                          rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 
     def merge_options(self) -> MergeOptions:
         return MergeOptions(hset=self.hset, d_max=self.d_max, w_occ=self.w_occ,

@@ -1,0 +1,106 @@
+"""The acceptance rule (remmerg.acceptance), applied to one local merge result: the
+bare threshold of the thesis, and the guards that refuse ambiguous placements and
+thin overlaps without calling them wrong."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from remmerg.acceptance import AcceptRule, Verdict, best_rival, guard, judge
+from remmerg.merger import Candidate, MergeOptions, MergeResult
+from remmerg.rivals import half_turn
+from remmerg.transform import Rigid2D
+from tests.test_rivals import PERIOD, RES, aisles, asymmetric_room, symmetric_room, window
+
+
+def one(a, b, t: Rigid2D) -> MergeResult:
+    """A result holding one candidate, scored by EvaLIM (a one-placement merger)."""
+    return MergeResult((Candidate.scored(t, MergeOptions().evaluator(a, b).evaluate(t), "x"),))
+
+
+def test_no_candidate_is_not_accepted():
+    a = window(aisles(), 0, 240)
+    v = judge(a, a, MergeResult((), "nothing"))
+    assert not v.accepted and v.score is None and v.reason == "no candidate"
+
+
+def test_below_threshold_is_not_accepted_and_not_refused():
+    w = asymmetric_room()
+    a, b = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
+    res = one(a, b, Rigid2D(3.0 + 8 * RES, 0.0, 0.1))
+    assert res.best is not None and res.best.score < 0.95
+    v = judge(a, b, res)
+    assert not v.accepted and v.refusal == "" and "< threshold" in v.reason
+
+
+def test_a_unique_placement_is_accepted_with_its_evidence():
+    w = asymmetric_room()
+    a, b = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
+    v = judge(a, b, one(a, b, Rigid2D(3.0, 0.0, 0.0)))
+    assert v.accepted and v.refusal == ""
+    assert v.overlap_fraction is not None and v.overlap_fraction > 0.9
+    assert "overlap" in v.reason
+
+
+def test_a_half_turn_of_a_symmetric_room_is_refused_as_ambiguous():
+    w = symmetric_room()
+    a, b = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
+    flipped = half_turn(Rigid2D(3.0, 0.0, 0.0), np.array([4.0, 2.5]))
+    res = one(a, b, flipped)
+    assert res.best is not None and res.best.score >= 0.95
+    v = judge(a, b, res)
+    assert not v.accepted and v.refusal.startswith("ambiguous")
+    assert v.rival is not None and v.rival > res.best.score - 0.05
+    assert judge(a, b, res, AcceptRule.thesis()).accepted  # the bare threshold takes it
+
+
+def test_a_shift_by_one_aisle_is_refused_by_the_period_probe():
+    w = aisles()
+    a, b = window(w, 0, 240), window(w, 60, 140, frame_x=6.0)
+    wrong = Rigid2D(PERIOD * RES, 0.0, 0.0) @ Rigid2D(6.0, 0.0, 0.0)
+    res = one(a, b, wrong)
+    assert not judge(a, b, res).accepted
+    assert judge(a, b, res, AcceptRule(probe_rivals=False)).accepted
+
+
+def test_a_thin_overlap_is_refused():
+    w = asymmetric_room()
+    # B is the right-hand quarter of the room seen from a frame shifted 3 m; A the
+    # left two thirds: they share 10 columns of 20.
+    a, b = window(w, 0, 55), window(w, 45, 80, frame_x=3.0)
+    res = one(a, b, Rigid2D(3.0, 0.0, 0.0))
+    assert res.best is not None and res.best.score >= 0.95
+    v = judge(a, b, res, AcceptRule(accept_overlap=0.5))
+    assert not v.accepted and "overlap" in v.refusal
+    assert judge(a, b, res, AcceptRule(accept_overlap=0.1)).accepted
+
+
+def test_another_mergers_rival_counts_only_where_it_overlaps():
+    w = asymmetric_room()
+    a, b = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
+    res = one(a, b, Rigid2D(3.0, 0.0, 0.0))
+    far = Rigid2D(30.0, 0.0, 0.0)
+    rule = AcceptRule(probe_rivals=False)
+    assert not judge(a, b, res, rule, extra=[(far, 0.99, 10 ** 6)]).accepted
+    assert judge(a, b, res, rule, extra=[(far, 0.99, 3)]).accepted
+
+
+def test_best_rival_ignores_placements_near_the_best():
+    best = Rigid2D(1.0, 1.0, 0.0)
+    near, far = Rigid2D(1.05, 1.0, 0.01), Rigid2D(3.0, 1.0, 0.0)
+    assert best_rival([(near, 0.99)], best, dist=0.5, angle=0.2) is None
+    assert best_rival([(near, 0.99), (far, 0.7)], best, dist=0.5, angle=0.2) == 0.7
+
+
+@pytest.mark.parametrize("rival, frac, refused", [
+    (None, 0.5, False), (0.90, 0.5, False), (0.96, 0.5, True), (None, 0.1, True)])
+def test_guard_refuses_close_rivals_and_thin_overlaps(rival, frac, refused):
+    note, refusal = guard(0.98, rival, frac, AcceptRule())
+    assert bool(refusal) == refused
+    assert ("rival" in note) == (rival is not None)
+
+
+def test_verdict_reason_reads_well():
+    assert Verdict(True, 0.97, 0.95).reason == "score 0.970 >= 0.950"
+    assert Verdict(False, 0.97, 0.95, refusal="ambiguous: x").reason == "refused: ambiguous: x"
