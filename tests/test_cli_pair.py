@@ -48,7 +48,7 @@ def test_json_shape_and_answer(pair, capsys):
     assert doc["best"] == doc["candidates"][0]
     scores = [c["score"] for c in doc["candidates"]]
     assert scores == sorted(scores, reverse=True)
-    assert doc["accepted"] is (doc["best"]["score"] >= 0.95)
+    assert doc["best"]["score"] >= 0.95
     best = Rigid2D(doc["best"]["x"], doc["best"]["y"], doc["best"]["yaw"])
     d, ang = error(a, b, best, TRUTH)
     assert d <= 1.0 and ang <= 1.0
@@ -61,6 +61,28 @@ def test_threshold_decides_accepted(pair, capsys):
     doc, _ = run_json(capsys, [str(pa), str(pb), "--merger", "hough", "--threshold", "1.0",
                                "--json", "-q"])
     assert doc["accepted"] is (doc["best"]["score"] >= 1.0)
+
+
+def test_an_ambiguous_best_is_not_accepted_unless_the_guards_are_off(tmp_map, capsys):
+    # A room that looks the same after a half-turn: both placements score ~1.
+    from test_rivals import RES, symmetric_room
+
+    w = symmetric_room()
+    pa = tmp_map(w, "a", resolution=RES)
+    pb = tmp_map(w, "b", resolution=RES, origin=(3.0, 0.0, 0.0))
+    doc, err = run_json(capsys, [str(pa), str(pb), "--merger", "hough", "--json"])
+    assert doc["best"]["score"] >= 0.95 and doc["accepted"] is False
+    assert "refused: ambiguous" in err
+    doc, _ = run_json(capsys, [str(pa), str(pb), "--merger", "hough", "--json", "-q",
+                               "--ambiguity", "0", "--accept-overlap", "0"])
+    assert doc["accepted"] is True  # the thesis's bare threshold
+
+
+@pytest.mark.parametrize("flag", ["--ambiguity", "--accept-overlap"])
+def test_guard_flags_are_checked(pair, capsys, flag):
+    _, _, pa, pb = pair
+    assert cmd_pair.main([str(pa), str(pb), flag, "1.5"]) == 2
+    assert "must lie in [0, 1]" in capsys.readouterr().err
 
 
 def test_no_match_is_null_best(tmp_map, capsys):
@@ -77,7 +99,7 @@ def test_table_output(pair, capsys):
     _, _, pa, pb = pair
     assert cmd_pair.main([str(pa), str(pb), "--merger", "hough", "--hset", "3", "-q"]) == 0
     out = capsys.readouterr().out
-    assert "yaw (deg)" in out and "best accepted at threshold 0.95" in out
+    assert "yaw (deg)" in out and "best accepted at threshold 0.95: score" in out
     assert len([ln for ln in out.splitlines() if ln.strip()[:1].isdigit()]) <= 3
 
 

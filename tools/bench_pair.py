@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 from remmerg.tools.common import progress
 
+from remmerg.acceptance import AcceptRule, judge
 from remmerg.grid import UNKNOWN, Lattice, OccupancyGrid, warp_array, warp_grid
 from remmerg.mapio import read_map
 from remmerg.merger import MergeOptions, get_merger
@@ -146,6 +147,11 @@ class PairRow:
     base_score: float
     base_s: float
     base_cpu: float
+    #: The project's acceptance rule (remmerg.acceptance.judge) on the merger's
+    #: result: accepted, refused (score >= threshold but a guard says no), seconds.
+    hough_accepted: bool = False
+    hough_refused: bool = False
+    rule_s: float = 0.0
 
 
 def _time(fn: Callable[[], object]) -> tuple[object, float, float]:
@@ -162,6 +168,8 @@ def run_pair(a: OccupancyGrid, b: OccupancyGrid, truth: Rigid2D, merger: str,
     res, t_h, c_h = _time(lambda: m.propose(a, b, (), opts))
     cands = res.candidates  # type: ignore[attr-defined]
     h_err = pair_error(a, b, cands[0].transform, truth) if cands else None
+    verdict, t_rule, _ = _time(lambda: judge(a, b, res, AcceptRule(threshold=opts.threshold),  # type: ignore[arg-type]
+                                             options=opts))
 
     def baseline() -> tuple[Rigid2D | None, float]:
         t = feature_baseline(a, b)
@@ -173,7 +181,9 @@ def run_pair(a: OccupancyGrid, b: OccupancyGrid, truth: Rigid2D, merger: str,
             "hough_err": h_err, "hough_score": cands[0].score if cands else 0.0,
             "hough_in_hset": any(_close(pair_error(a, b, c.transform, truth)) for c in cands),
             "hough_s": t_h, "hough_cpu": c_h, "base_err": pair_error(a, b, t_b, truth) if t_b is not None else None,
-            "base_score": s_b, "base_s": dt_b, "base_cpu": dc_b}
+            "base_score": s_b, "base_s": dt_b, "base_cpu": dc_b,
+            "hough_accepted": verdict.accepted,  # type: ignore[attr-defined]
+            "hough_refused": bool(verdict.refusal), "rule_s": t_rule}  # type: ignore[attr-defined]
 
 
 def fleet_rows(maps: list[Path], seeds: range, robots: int, duration: float, merger: str,
@@ -285,6 +295,14 @@ def summary(rows: list[PairRow], threshold: float) -> dict[str, object]:
                     "max_ms": 1e3 * max(times) if times else None,
                     "median_cpu_ms": 1e3 * statistics.median(cpus) if cpus else None}
     out["hough"]["in_hset"] = sum(r.hough_in_hset for r in big)  # type: ignore[index]
+    out["rule"] = {
+        "bare_accepted_right": sum(r.hough_score >= threshold and _ok(r.hough_err) for r in big),
+        "accepted_right": sum(r.hough_accepted and _ok(r.hough_err) for r in big),
+        "refused_right": sum(r.hough_refused and _ok(r.hough_err) for r in big),
+        "false_accepts": sum(r.hough_accepted and not _ok(r.hough_err) for r in rows),
+        "gross_false_accepts": sum(r.hough_accepted and _gross(r.hough_err) for r in rows),
+        "refused_wrong": sum(r.hough_refused and not _ok(r.hough_err) for r in rows),
+        "median_ms": 1e3 * statistics.median([r.rule_s for r in rows]) if rows else None}
     return out
 
 
@@ -304,9 +322,21 @@ def format_report(rows: list[PairRow], timing: list[dict[str, object]], threshol
             f"| {label} | {_pct(m['found'], nb)} | {_pct(m['found_where_truth_passes'], nt)} | "  # type: ignore[index,arg-type]
             f"{hset} | {_pct(m['false_accepts'], n)} | {m['gross_false_accepts']} | "  # type: ignore[index,arg-type]
             f"{m['median_ms']:.0f} | {m['max_ms']:.0f} | {m['median_cpu_ms']:.0f} |")  # type: ignore[index]
+    u = s["rule"]  # type: ignore[assignment]
+    lines += ["", f"The acceptance rule (remmerg.acceptance: threshold {threshold}, ambiguity and "
+              "overlap guards, rival probes) on the same results:", "",
+              "| rule | right and accepted (overlap >= 30 %) | right but refused | false accepts "
+              "(all pairs) | of them gross | wrong and refused | rule median ms |",
+              "|---|---|---|---|---|---|---|",
+              f"| bare threshold | {_pct(u['bare_accepted_right'], nb)} | 0 | "  # type: ignore[index]
+              f"{_pct(h['false_accepts'], n)} | {h['gross_false_accepts']} | 0 | 0 |",  # type: ignore[index]
+              f"| project rule | {_pct(u['accepted_right'], nb)} | {u['refused_right']} | "  # type: ignore[index]
+              f"{_pct(u['false_accepts'], n)} | {u['gross_false_accepts']} | {u['refused_wrong']} | "  # type: ignore[index]
+              f"{u['median_ms']:.0f} |"]  # type: ignore[index]
     lines += ["",
-              "| world | pairs | overlap >= 30 % | found | baseline found | false acc. | baseline false acc. |",
-             "|---|---|---|---|---|---|---|"]
+              "| world | pairs | overlap >= 30 % | found | baseline found | false acc. | baseline false acc. "
+              "| false acc. after the rule |",
+              "|---|---|---|---|---|---|---|---|"]
     for world in sorted({r.world for r in rows}):
         rs = [r for r in rows if r.world == world]
         big = [r for r in rs if r.overlap >= OVERLAP_MIN]
@@ -314,7 +344,8 @@ def format_report(rows: list[PairRow], timing: list[dict[str, object]], threshol
             f"| {world} | {len(rs)} | {len(big)} | {sum(_ok(r.hough_err) for r in big)} | "
             f"{sum(_ok(r.base_err) for r in big)} | "
             f"{sum(_false_accept(r.hough_err, r.hough_score, threshold) for r in rs)} | "
-            f"{sum(_false_accept(r.base_err, r.base_score, threshold) for r in rs)} |")
+            f"{sum(_false_accept(r.base_err, r.base_score, threshold) for r in rs)} | "
+            f"{sum(r.hough_accepted and not _ok(r.hough_err) for r in rs)} |")
     if timing:
         lines += ["", f"| cells | pairs | {merger} median ms | {merger} max ms | {merger} median CPU ms "
                       f"| baseline median ms | baseline max ms | baseline median CPU ms | {merger} found "

@@ -2,7 +2,11 @@
 
 Proposes up to ``--hset`` rigid transforms placing map B in map A's world frame
 (``p_A = R(yaw) p_B + (x, y)``, metres and radians), each scored by EvaLIM, best
-first; the best is accepted when its score reaches ``--threshold``.
+first. The best is accepted when its score reaches ``--threshold`` and the
+project's acceptance guards (:mod:`remmerg.acceptance`, the same rule as the
+engine's) do not refuse it: no distinct placement scoring within ``--ambiguity``
+of it, an overlap of at least ``--accept-overlap`` of the smaller map.
+``--ambiguity 0 --accept-overlap 0`` is the thesis's bare threshold.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from typing import Any
 
 from remmerg.tools.common import ArgumentParser, UsageError, check_map_file, cli_entry, print_json
 
+from remmerg.acceptance import AcceptRule, Verdict, judge
 from remmerg.evalim import DEFAULT_D_MAX
 from remmerg.mapio import read_map
 from remmerg.merger import (
@@ -50,6 +55,12 @@ class PairConfig:
     time_budget: float | None = None
     json: bool = False
     quiet: bool = False
+    ambiguity: float = AcceptRule().ambiguity
+    accept_overlap: float = AcceptRule().accept_overlap
+
+    def rule(self) -> AcceptRule:
+        return AcceptRule(threshold=self.threshold, ambiguity=self.ambiguity,
+                          accept_overlap=self.accept_overlap)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,7 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
             "Proposes up to HSET rigid transforms placing map B in map A's frame,\n"
             "p_A = R(yaw) p_B + (x, y) (metres, radians; frames from the YAML origins),\n"
             "each scored by EvaLIM (1 = the maps agree wherever both are known), best\n"
-            "first. The result is accepted when the best score reaches the threshold.\n\n"
+            "first. The best is accepted when its score reaches the threshold and no\n"
+            "acceptance guard refuses it: a distinct placement (other candidates, the\n"
+            "half-turn, shifts by the map's repeat period) scoring within AMBIGUITY of\n"
+            "it, or an overlap below ACCEPT_OVERLAP of the smaller map (the engine's\n"
+            "rule; --ambiguity 0 --accept-overlap 0 is the thesis's bare threshold).\n\n"
             "Mergers: hough (Carpin's Hough spectrum, the thesis's), the others the\n"
             "project has, and auto (every merger's candidates pooled, EvaLIM decides)."),
         epilog=(
@@ -80,6 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"EvaLIM distance tolerance in cells of the finer map (default {DEFAULT_D_MAX})")
     p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, metavar="H",
                    help=f"accept when the best score is >= H, in [0, 1] (default {DEFAULT_THRESHOLD})")
+    p.add_argument("--ambiguity", type=float, default=AcceptRule().ambiguity, metavar="A",
+                   help="refuse when a distinct placement scores within A of the best "
+                        f"(default {AcceptRule().ambiguity}; 0: off)")
+    p.add_argument("--accept-overlap", type=float, default=AcceptRule().accept_overlap,
+                   metavar="F", help="refuse when the maps share less than F of the smaller "
+                   f"map's known cells (default {AcceptRule().accept_overlap}; 0: off)")
     p.add_argument("--merger", default=None, metavar="NAME",
                    help=f"local merger: {', '.join(names)} (default {default_merger()})")
     p.add_argument("--time-budget", type=float, default=None, metavar="S",
@@ -99,15 +120,18 @@ def parse_config(argv: list[str] | None) -> PairConfig:
         raise UsageError(f"--threshold must lie in [0, 1], got {a.threshold}")
     if a.time_budget is not None and not (math.isfinite(a.time_budget) and a.time_budget > 0):
         raise UsageError(f"--time-budget must be a positive number of seconds, got {a.time_budget}")
+    for flag, v in (("--ambiguity", a.ambiguity), ("--accept-overlap", a.accept_overlap)):
+        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+            raise UsageError(f"{flag} must lie in [0, 1], got {v}")
     merger = a.merger or default_merger()
     if merger not in available_mergers():
         raise UsageError(f"unknown merger {merger!r}; available: {', '.join(available_mergers())}")
     return PairConfig(a.map_a, a.map_b, a.hset, a.dmax, a.threshold, merger, a.time_budget,
-                      a.json, a.quiet)
+                      a.json, a.quiet, a.ambiguity, a.accept_overlap)
 
 
-def run(config: PairConfig) -> MergeResult:
-    """Read both maps and run the local merger."""
+def run(config: PairConfig) -> tuple[MergeResult, Verdict]:
+    """Read both maps, run the local merger and apply the acceptance rule."""
     def say(msg: str) -> None:
         if not config.quiet:
             print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
@@ -123,20 +147,23 @@ def run(config: PairConfig) -> MergeResult:
     result = get_merger(config.merger).propose(a, b, (), opts)
     say(f"{len(result.candidates)} candidates in {time.perf_counter() - start:.2f} s"
         + (f" ({result.reason})" if result.reason else ""))
-    return result
+    verdict = judge(a, b, result, config.rule(), options=opts)
+    if result:
+        say(verdict.reason)
+    return result, verdict
 
 
-def to_json(result: MergeResult, threshold: float) -> dict[str, Any]:
+def to_json(result: MergeResult, verdict: Verdict) -> dict[str, Any]:
     """The contract's object: accepted, best (or null), candidates."""
     best = result.best
     return {
-        "accepted": result.accepted(threshold),
+        "accepted": verdict.accepted,
         "best": best.as_dict() if best is not None else None,
         "candidates": [c.as_dict() for c in result.candidates],
     }
 
 
-def format_result(result: MergeResult, threshold: float) -> str:
+def format_result(result: MergeResult, verdict: Verdict) -> str:
     """A readable table of the candidates."""
     if not result:
         return f"no match: {result.reason or 'no candidate found'}"
@@ -145,19 +172,19 @@ def format_result(result: MergeResult, threshold: float) -> str:
         t = c.transform
         lines.append(f"{i:>3}  {t.x:9.3f}  {t.y:9.3f}  {math.degrees(t.yaw):9.2f}  "
                      f"{c.score:6.4f}  {c.merger}")
-    verdict = "accepted" if result.accepted(threshold) else "not accepted"
-    lines.append(f"best {verdict} at threshold {threshold}")
+    said = "accepted" if verdict.accepted else "not accepted"
+    lines.append(f"best {said} at threshold {verdict.threshold}: {verdict.reason}")
     return "\n".join(lines)
 
 
 @cli_entry(PROG)
 def main(argv: list[str] | None = None) -> int:
     config = parse_config(argv)
-    result = run(config)
+    result, verdict = run(config)
     if config.json:
-        print_json(to_json(result, config.threshold))
+        print_json(to_json(result, verdict))
     else:
-        print(format_result(result, config.threshold))
+        print(format_result(result, verdict))
     return 0
 
 
