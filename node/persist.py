@@ -5,7 +5,8 @@ file, never a torn one, even if the process is killed with SIGKILL or the
 machine loses power mid-write.
 
 Two users: the merger's state (:func:`save_merger_state`, an envelope around
-``remmerg.codec.state.pack_state``) and a robot's last published map version
+``remmerg.codec.state.pack_state``; :class:`MergerStateFile` keeps the last good
+state and reserves tree versions ahead) and a robot's last published map version
 (:class:`VersionCounter`).
 """
 
@@ -23,9 +24,13 @@ import msgpack
 from remmerg.errors import WireFormatError
 
 __all__ = ["atomic_write", "MergerSnapshot", "save_merger_state", "load_merger_state",
-           "VersionCounter"]
+           "MergerStateFile", "RESERVE", "VersionCounter"]
 
 SNAPSHOT_SCHEMA = 1
+#: tree versions reserved in the state file at a time by trees published between
+#: two saves (a restart after a kill may skip up to this many versions; they only
+#: need to grow)
+RESERVE = 64
 
 
 def atomic_write(path: str | Path, data: bytes) -> None:
@@ -95,6 +100,56 @@ def load_merger_state(path: str | Path) -> MergerSnapshot | None:
         raise WireFormatError(f"{path}: not a merger state file of schema {SNAPSHOT_SCHEMA}")
     return MergerSnapshot(doc["fleet"], doc["merger_id"], doc["epoch"], doc["version"],
                           doc["engine"], dict(doc.get("extra") or {}))
+
+
+class MergerStateFile:
+    """A merger's state file and its last good packed engine state.
+
+    :meth:`save` after every iteration; :meth:`reserve` before publishing a tree
+    whose version is above the saved one (in the middle of an iteration), so a
+    merger killed right after publishing still resumes above every version it
+    published. Versions are reserved :data:`RESERVE` at a time: one write + fsync
+    per ``RESERVE`` such trees, not per tree. Without a ``path`` nothing is
+    written, but the last good state is still kept (to recover from a failed
+    iteration).
+    """
+
+    def __init__(self, path: str | Path | None, fleet: str, merger_id: str) -> None:
+        self.path = None if path is None else Path(path)
+        self.fleet, self.merger_id = fleet, merger_id
+        self.good: bytes | None = None  # packed engine state after the last good iteration
+        self.reserved = 0  # versions up to this one are covered by the file
+
+    def load(self) -> MergerSnapshot | None:
+        """The snapshot in the file (None without a file); it becomes the last good state.
+
+        Raises
+        ------
+        WireFormatError
+            When the file is not a merger state, or one of another fleet.
+        """
+        snap = load_merger_state(self.path) if self.path is not None else None
+        if snap is not None:
+            if snap.fleet != self.fleet:
+                raise WireFormatError(f"{self.path}: state of fleet {snap.fleet!r}, not {self.fleet!r}")
+            self.good = snap.engine
+        return snap
+
+    def save(self, engine: bytes, epoch: int, version: int) -> None:
+        """Keep ``engine`` as the last good state and write it with ``epoch`` and ``version``."""
+        self.good = engine
+        if self.path is not None:
+            save_merger_state(self.path, MergerSnapshot(self.fleet, self.merger_id, epoch,
+                                                        version, engine, {}))
+            self.reserved = version
+
+    def reserve(self, epoch: int, version: int) -> None:
+        """Make sure the file covers ``version`` (with the last good state) before it goes out."""
+        if self.path is None or self.good is None or version <= self.reserved:
+            return
+        self.reserved = version + RESERVE
+        save_merger_state(self.path, MergerSnapshot(self.fleet, self.merger_id, epoch,
+                                                    self.reserved, self.good, {}))
 
 
 class VersionCounter:
