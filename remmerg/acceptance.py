@@ -45,7 +45,8 @@ class AcceptRule:
     ``rival_cells`` / ``rival_degrees``: how far a placement must be from the
     best to count as a rival; ``rival_overlap``: the share of the smaller map a
     rival must overlap to count (0: any that scores); ``probe_periods``: repeat
-    vectors of the first map probed, each with both signs.
+    vectors of the first map probed, each with both signs; ``probe_fits``: other
+    fits of the second map on the first (:func:`remmerg.rivals.other_fits`) probed.
     """
 
     threshold: float = DEFAULT_THRESHOLD
@@ -53,6 +54,7 @@ class AcceptRule:
     accept_overlap: float = 0.2
     probe_rivals: bool = True
     probe_periods: int = 2
+    probe_fits: int = 0
     rival_cells: float = 10.0
     rival_degrees: float = 10.0
     rival_overlap: float = 0.2
@@ -113,7 +115,7 @@ def probe_score(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: 
     cell = cell or max(a.resolution, b.resolution)
     dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
     found = probe_rival(
-        evaluate, a, b, t, periods=rule.probe_periods, min_dist=dist,
+        evaluate, a, b, t, periods=rule.probe_periods, fits=rule.probe_fits, min_dist=dist,
         distinct=lambda q, r: not q.close_to(t, dist=dist, angle=angle) and counts(r),
         floor=score - rule.ambiguity - 0.1,
         refine=lambda ev, start: refine(ev, start, cell, steps=((2.0, 1.0), (1.0, 0.5)),

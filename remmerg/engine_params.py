@@ -83,6 +83,7 @@ class EngineParams:
     accept_overlap: float = 0.2
     probe_rivals: bool = True
     probe_periods: int = 2
+    probe_fits: int = 0
     rival_mergers: tuple[str, ...] = ()
     rival_overlap: float = 0.2
     reject_cells: float = 1.5
@@ -111,7 +112,8 @@ class EngineParams:
         """The acceptance rule (:mod:`remmerg.acceptance`) at ``threshold``."""
         return AcceptRule(threshold=threshold, ambiguity=self.ambiguity,
                           accept_overlap=self.accept_overlap, probe_rivals=self.probe_rivals,
-                          probe_periods=self.probe_periods, rival_cells=self.rival_cells,
+                          probe_periods=self.probe_periods, probe_fits=self.probe_fits,
+                          rival_cells=self.rival_cells,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 
     def merge_options(self) -> MergeOptions:

@@ -13,7 +13,11 @@ This module builds such rivals cheaply from the winning transform ``T``:
   overlap (where B, placed by ``T``, meets A's known cells);
 - period shifts: ``T`` followed by a translation by each of the strongest peaks
   of the 2-D autocorrelation of A's occupied cells (the repeat vectors of A's
-  own structure), both signs.
+  own structure), both signs;
+- other fits: ``T`` followed by each of the strongest *other* peaks of the
+  cross-correlation of A's occupied cells with B's, placed by ``T`` -- where
+  else, at the same rotation, B's walls land on A's (another aisle, another
+  office of a row), whatever A's global period is.
 
 Each probe is hill-climbed a little on EvaLIM (a rival one cell or one degree off
 its own optimum must not look worse than it is). Pure numpy + OpenCV.
@@ -31,7 +35,7 @@ from .evalim import EvalResult
 from .grid import OCCUPIED, UNKNOWN, OccupancyGrid
 from .transform import Rigid2D
 
-__all__ = ["half_turn", "overlap_centroid", "repeat_vectors", "probe_rival"]
+__all__ = ["half_turn", "other_fits", "overlap_centroid", "repeat_vectors", "probe_rival"]
 
 #: Side (cells) of the downsampled image whose autocorrelation gives the periods.
 _AC_SIDE = 256
@@ -94,12 +98,63 @@ def repeat_vectors(a: OccupancyGrid, count: int, min_dist: float) -> list[np.nda
     return out
 
 
+def _raster(points: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    img = np.zeros(shape, np.float32)
+    ix = np.rint(points).astype(np.int64)
+    ok = (ix[:, 0] >= 0) & (ix[:, 0] < shape[1]) & (ix[:, 1] >= 0) & (ix[:, 1] < shape[0])
+    np.add.at(img, (ix[ok, 1], ix[ok, 0]), 1.0)
+    return np.minimum(img, 1.0)
+
+
+def other_fits(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, count: int,
+               min_dist: float) -> list[np.ndarray]:
+    """The ``count`` strongest translations (metres, A's world frame) that move B,
+    placed by ``t``, onto other walls of A: peaks of the cross-correlation of the
+    two maps' occupied cells (on a grid of <= ``_AC_SIDE`` cells a side) at least
+    ``min_dist`` from no shift, strongest first."""
+    if count < 1:
+        return []
+    rb, cb = np.nonzero(b.states() == OCCUPIED)
+    ra, ca = np.nonzero(a.states() == OCCUPIED)
+    if rb.size == 0 or ra.size == 0:
+        return []
+    step = max(1, rb.size // _SAMPLES)
+    world = t.apply(b.lattice.cell_to_world(rb[::step], cb[::step]))
+    to_a = a.origin.inverse()
+    f = max(1, math.ceil(max(a.shape) / _AC_SIDE))
+    cell = a.resolution * f
+    pb = to_a.apply(world) / cell - 0.5  # (x, y) in A's downsampled cells
+    pa = (np.column_stack([ca, ra]).astype(np.float64) + 0.5) * (a.resolution / cell) - 0.5
+    lo = np.floor(np.minimum(pb.min(axis=0), 0.0))
+    hi = np.ceil(np.maximum(pb.max(axis=0), pa.max(axis=0))) + 1
+    shape = (int(hi[1] - lo[1]), int(hi[0] - lo[0]))
+    if max(shape) > 4 * _AC_SIDE:  # B placed far off A: nothing to compare
+        return []
+    ia, ib = _raster(pa - lo, shape), _raster(pb - lo, shape)
+    h, w = shape
+    fa = np.fft.rfft2(ia, s=(2 * h, 2 * w))
+    fb = np.fft.rfft2(ib, s=(2 * h, 2 * w))
+    cc = np.fft.fftshift(np.fft.irfft2(fa * np.conj(fb), s=(2 * h, 2 * w))).astype(np.float32)
+    peak = cc >= cv2.dilate(cc, np.ones((5, 5), np.uint8))
+    rr, cs = np.nonzero(peak & (cc > 0))
+    dy, dx = rr - h, cs - w
+    far = np.hypot(dx, dy) * cell >= min_dist
+    order = np.argsort(-cc[rr[far], cs[far]])[:count]
+    c, s_ = math.cos(a.origin.yaw), math.sin(a.origin.yaw)
+    out = []
+    for i in order:
+        x, y = dx[far][i] * cell, dy[far][i] * cell
+        out.append(np.array([c * x - s_ * y, s_ * x + c * y]))
+    return out
+
+
 def probe_rival(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: OccupancyGrid,
                 t: Rigid2D, *, periods: int, min_dist: float,
                 distinct: Callable[[Rigid2D, EvalResult], bool],
                 refine: Callable[..., tuple[Rigid2D, EvalResult]],
-                floor: float = 0.0) -> tuple[float, Rigid2D] | None:
-    """Best-scoring probe placement (half-turn, +/- period shifts) that stays a
+                floor: float = 0.0, fits: int = 0) -> tuple[float, Rigid2D] | None:
+    """Best-scoring probe placement (half-turn, +/- period shifts, the ``fits``
+    strongest other fits of :func:`other_fits`) that stays a
     distinct placement from ``t`` after refinement, as (score, transform).
 
     ``distinct(p, result)`` says whether ``p`` (scored ``result``) counts as a
@@ -115,6 +170,8 @@ def probe_rival(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: 
     for v in repeat_vectors(a, periods, min_dist):
         for sign in (1.0, -1.0):
             probes.append(Rigid2D(sign * float(v[0]), sign * float(v[1]), 0.0) @ t)
+    for v in other_fits(a, b, t, fits, min_dist):
+        probes.append(Rigid2D(float(v[0]), float(v[1]), 0.0) @ t)
     best: tuple[float, Rigid2D] | None = None
     for p in probes:
         q, r = p, evaluate(p)

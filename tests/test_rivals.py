@@ -183,3 +183,32 @@ def test_merge_result_without_candidates_is_not_probed():
     engine.update_map("B", window(w, 60, 140), 0)
     events = engine.iterate()
     assert events[-1].kind == "fail" and "nothing here" in events[-1].reason
+
+
+def test_other_fits_find_the_neighbouring_aisles():
+    # B (aisles 2-4 of the hall) placed one aisle off; among its strongest other
+    # fits on A are one aisle back (the truth) and one aisle on, along the row.
+    from remmerg.rivals import other_fits
+
+    w = aisles()
+    a, b = window(w, 0, 240), window(w, 60, 140, frame_x=6.0)
+    wrong = Rigid2D(PERIOD * RES, 0.0, 0.0) @ Rigid2D(6.0, 0.0, 0.0)
+    fits = other_fits(a, b, wrong, 3, min_dist=1.0)
+    steps = {round(float(v[0]) / (PERIOD * RES)) for v in fits}
+    assert {-1, 1} <= steps
+    assert all(abs(float(v[1])) <= 3 * RES for v in fits)
+    assert other_fits(a, b, wrong, 0, min_dist=1.0) == []
+    assert other_fits(a, b, Rigid2D(500.0, 0.0, 0.0), 3, min_dist=1.0) == []  # far off A
+
+
+def test_the_other_fits_probe_scores_the_truth_as_the_rival():
+    from remmerg.acceptance import AcceptRule, probe_score
+
+    w = aisles()
+    a, b = window(w, 0, 240), window(w, 60, 140, frame_x=6.0)
+    wrong = Rigid2D(PERIOD * RES, 0.0, 0.0) @ Rigid2D(6.0, 0.0, 0.0)
+    ev = PairEvaluator(a, b).evaluate
+    score = ev(wrong).score
+    rival = probe_score(ev, a, b, wrong, score, AcceptRule(probe_periods=0, probe_fits=3),
+                        lambda r: True)
+    assert rival is not None and rival >= score - 0.05

@@ -140,7 +140,7 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> F
                           component_merging=args.component_merging,
                           keep_margin=args.keep_margin, ambiguity=args.ambiguity,
                           accept_overlap=args.accept_overlap, probe_rivals=not args.no_probe,
-                          rival_mergers=tuple(args.rival_mergers),
+                          rival_mergers=tuple(args.rival_mergers), probe_fits=args.probe_fits,
                           rival_overlap=args.rival_overlap,
                           recheck_refine=not args.no_retune)
     eng = Engine(params)
@@ -335,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="refuse a merge sharing less than this fraction of the smaller map")
     p.add_argument("--no-probe", action="store_true",
                    help="no half-turn / period-shift rival probes (the round-1 guard)")
+    p.add_argument("--probe-fits", type=int, default=EngineParams().probe_fits, metavar="N",
+                   help="also probe the N strongest other fits of the right map on the left "
+                        f"(cross-correlation peaks; default {EngineParams().probe_fits})")
     p.add_argument("--rival-mergers", nargs="*", default=list(EngineParams().rival_mergers),
                    help="mergers asked for a rival placement (none: the round-1 guard)")
     p.add_argument("--rival-overlap", type=float, default=EngineParams().rival_overlap,
@@ -364,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"merger {args.merger}, adaptive {args.adaptive}, component merging "
           f"{args.component_merging}, keep margin {args.keep_margin}, "
           f"ambiguity {args.ambiguity}, accept overlap {args.accept_overlap}, "
-          f"rival probes {not args.no_probe}, rival mergers {args.rival_mergers}, "
+          f"rival probes {not args.no_probe} (other fits {args.probe_fits}), rival mergers {args.rival_mergers}, "
           f"rival overlap {args.rival_overlap}, retune {not args.no_retune}, "
           f"{args.stages} stages x {args.steps} steps, duration {args.duration:.0f} s\n")
     if rows:
