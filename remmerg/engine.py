@@ -138,14 +138,19 @@ class Engine:
 
     # -- the iteration --------------------------------------------------------
     def iterate(self, t_max: float | None = None, *,
-                progress: Callable[[list[Event]], None] | None = None) -> list[Event]:
+                progress: Callable[[list[Event]], None] | None = None,
+                should_stop: Callable[[], bool] | None = None) -> list[Event]:
         """Run one ReMMerg iteration; returns the events of the merge log.
 
         ``t_max`` (seconds) overrides ``params.t_max`` for this iteration.
         ``progress``, if given, is called with the iteration's events so far after
         the re-evaluation step and after every accepted merge, so a caller (the
         merger node) can publish the tree while a long iteration runs; the
-        engine's decisions do not depend on it.
+        engine's decisions do not depend on it. ``should_stop``, if given, is asked
+        after the re-evaluation and after every merge attempt; when it returns
+        True the iteration ends there (the remaining attempts wait for the next
+        one), so a caller can take in new maps without waiting for a long
+        iteration.
         """
         self.iteration += 1
         events, self._pending = self._pending, []
@@ -157,7 +162,7 @@ class Engine:
         budget = self.params.t_max if t_max is None else t_max
         s = merge_count(n, budget, self.t_lok)
         attempts = 0
-        while attempts < s:
+        while attempts < s and not (should_stop is not None and should_stop()):
             before = len(self.tree.hypotheses)
             pair = self._next_pair()
             if pair is not None:

@@ -433,3 +433,26 @@ def test_progress_is_reported_after_reevaluation_and_each_accepted_merge():
     assert accepted, "the staged fleet merges in its first iteration"
     # one call after re-evaluation (no hypothesis yet), then one per accepted merge
     assert calls == list(range(len(accepted) + 1))
+
+
+def test_should_stop_ends_an_iteration_between_attempts():
+    # Three lone maps need two attempts; a caller that asks to stop after the
+    # first gets one attempt now and the rest in the next iteration.
+    def room(k: int) -> OccupancyGrid:
+        w = np.full((30, 30), FREE, np.int8)
+        w[0, :] = w[-1, :] = w[:, 0] = w[:, -1] = OCCUPIED
+        w[5:8 + k, 5:9] = OCCUPIED
+        return OccupancyGrid.from_states(w, 0.1)
+
+    calls: list[int] = []
+    eng = Engine(EngineParams())
+    for i in range(3):
+        eng.update_map(f"m{i}", room(i), 0)
+
+    def stop() -> bool:
+        calls.append(1)
+        return len(calls) > 1
+
+    first = eng.iterate(should_stop=stop)
+    assert sum(e.kind == "propose" for e in first) == 1
+    assert sum(e.kind == "propose" for e in eng.iterate()) >= 1
