@@ -39,6 +39,9 @@ __all__ = ["half_turn", "other_fits", "overlap_centroid", "repeat_vectors", "pro
 
 #: Side (cells) of the downsampled image whose autocorrelation gives the periods.
 _AC_SIDE = 256
+#: Metres between two "other fits" (a shift of less is the same fit, climbed by
+#: refinement; repeated structures in buildings -- rooms, aisles -- are wider).
+_FIT_SEPARATION = 2.0
 #: Known cells of B sampled to find the overlap centroid.
 _SAMPLES = 20000
 
@@ -137,15 +140,20 @@ def other_fits(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, count: int,
     cc = np.fft.fftshift(np.fft.irfft2(fa * np.conj(fb), s=(2 * h, 2 * w))).astype(np.float32)
     peak = cc >= cv2.dilate(cc, np.ones((5, 5), np.uint8))
     rr, cs = np.nonzero(peak & (cc > 0))
-    dy, dx = rr - h, cs - w
-    far = np.hypot(dx, dy) * cell >= min_dist
-    order = np.argsort(-cc[rr[far], cs[far]])[:count]
+    dy, dx = (rr - h) * cell, (cs - w) * cell
+    # Walls make ridges of local maxima; keep the strongest peak per
+    # neighbourhood of _FIT_SEPARATION (and none near no shift).
+    sep = max(min_dist, _FIT_SEPARATION)
+    chosen: list[tuple[float, float]] = []
+    for i in np.argsort(-cc[rr, cs]):
+        x, y = float(dx[i]), float(dy[i])
+        if math.hypot(x, y) < sep or any(math.hypot(x - u, y - v) < sep for u, v in chosen):
+            continue
+        chosen.append((x, y))
+        if len(chosen) >= count:
+            break
     c, s_ = math.cos(a.origin.yaw), math.sin(a.origin.yaw)
-    out = []
-    for i in order:
-        x, y = dx[far][i] * cell, dy[far][i] * cell
-        out.append(np.array([c * x - s_ * y, s_ * x + c * y]))
-    return out
+    return [np.array([c * x - s_ * y, s_ * x + c * y]) for x, y in chosen]
 
 
 def probe_rival(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: OccupancyGrid,
