@@ -25,7 +25,7 @@ from remmerg.mapio import (
 from remmerg.pnm import read_pnm, write_pgm
 from remmerg.transform import Rigid2D
 
-SHARED_MAPS = sorted(Path("/work/shared/maps").glob("*/*.yaml"))
+SHARED_MAPS = sorted((Path(__file__).resolve().parents[2] / "shared" / "maps").glob("*/*.yaml"))
 
 
 def _yaml(path: Path, image: str, **kw: object) -> Path:

@@ -1,7 +1,7 @@
 """Benchmark of the ReMMerg engine: ``tools/bench merge [--json] [...]``.
 
 Part 1, quality (thesis 5.2-5.3): fleets of 5-9 simulated robots mapping each
-world of /work/shared/maps (``tools.dataset.make_fleet``, 5 growing stages, as the
+world of ../shared/maps (``tools.dataset.make_fleet``, 5 growing stages, as the
 thesis staged its maps), merged by the engine with ``--steps`` iterations after
 each stage. Per fleet: the largest hypothesis as % of the maps, hypotheses of the
 final tree that are incorrect, every merge ever accepted and how many of them were
@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from remmerg.tools.common import shared_maps
 
 from remmerg.engine import Engine, EngineParams
 from remmerg.grid import UNKNOWN, Lattice, OccupancyGrid, warp_array
@@ -38,7 +39,7 @@ from remmerg.merger import available_mergers
 from remmerg.transform import Rigid2D
 from remmerg.tree import Hypothesis
 
-MAPS = Path("/work/shared/maps")
+MAPS = shared_maps()
 WORLDS = ["freiburg_079", "freiburg_101", "hbrs_athome_lab", "intel_lab", "rplidar_office",
           "sim_nav2_warehouse", "willow_garage"]
 
@@ -141,6 +142,7 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> F
                           keep_margin=args.keep_margin, ambiguity=args.ambiguity,
                           accept_overlap=args.accept_overlap, probe_rivals=not args.no_probe,
                           rival_mergers=tuple(args.rival_mergers), probe_fits=args.probe_fits,
+                          recheck_guard=args.recheck_guard,
                           rival_overlap=args.rival_overlap,
                           recheck_refine=not args.no_retune)
     eng = Engine(params)
@@ -335,6 +337,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="refuse a merge sharing less than this fraction of the smaller map")
     p.add_argument("--no-probe", action="store_true",
                    help="no half-turn / period-shift rival probes (the round-1 guard)")
+    p.add_argument("--recheck-guard", type=float, default=EngineParams().recheck_guard,
+                   metavar="G", help="judge a passing hypothesis again by the acceptance rule "
+                   "each time its maps grew by G of their known cells "
+                   f"(default {EngineParams().recheck_guard}; 0: never)")
     p.add_argument("--probe-fits", type=int, default=EngineParams().probe_fits, metavar="N",
                    help="also probe the N strongest other fits of the right map on the left "
                         f"(cross-correlation peaks; default {EngineParams().probe_fits})")
@@ -367,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"merger {args.merger}, adaptive {args.adaptive}, component merging "
           f"{args.component_merging}, keep margin {args.keep_margin}, "
           f"ambiguity {args.ambiguity}, accept overlap {args.accept_overlap}, "
-          f"rival probes {not args.no_probe} (other fits {args.probe_fits}), rival mergers {args.rival_mergers}, "
+          f"rival probes {not args.no_probe} (other fits {args.probe_fits}), re-judge at growth {args.recheck_guard}, rival mergers {args.rival_mergers}, "
           f"rival overlap {args.rival_overlap}, retune {not args.no_retune}, "
           f"{args.stages} stages x {args.steps} steps, duration {args.duration:.0f} s\n")
     if rows:

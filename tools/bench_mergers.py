@@ -34,6 +34,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from remmerg.tools.common import shared_maps
 
 from remmerg.grid import UNKNOWN, Lattice, OccupancyGrid, warp_grid
 from remmerg.mapio import read_map
@@ -43,7 +44,7 @@ from remmerg.transform import Rigid2D
 from .common import cli_entry
 from .dataset import make_fleet
 
-DEFAULT_MAPS = Path("/work/shared/maps")
+DEFAULT_MAPS = shared_maps()
 
 
 @dataclass(frozen=True)

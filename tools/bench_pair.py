@@ -40,7 +40,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from remmerg.tools.common import progress
+from remmerg.tools.common import progress, shared_maps
 
 from remmerg.acceptance import AcceptRule, judge
 from remmerg.grid import UNKNOWN, Lattice, OccupancyGrid, warp_array, warp_grid
@@ -48,7 +48,7 @@ from remmerg.mapio import read_map
 from remmerg.merger import MergeOptions, get_merger
 from remmerg.transform import Rigid2D
 
-DEFAULT_MAPS = Path("/work/shared/maps")
+DEFAULT_MAPS = shared_maps()
 SIZES = (250, 1000, 2000)
 OVERLAP_MIN = 0.30
 TOL_CELLS, TOL_DEG = 2.0, 3.0

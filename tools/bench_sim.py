@@ -21,6 +21,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from remmerg.tools.common import shared_maps
 
 from remmerg.evalim import evalim
 from remmerg.grid import FREE, OCCUPIED, OccupancyGrid, warp_grid
@@ -31,7 +32,7 @@ from remmerg.transform import Rigid2D
 
 from .dataset import make_fleet
 
-MAPS = Path("/work/shared/maps")
+MAPS = shared_maps()
 
 
 def speed(n: int, sensor: str, duration: float, rate: float = 50.0) -> tuple[float, float]:

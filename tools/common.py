@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 
-__all__ = ["ArgumentParser", "cli_entry", "print_json", "progress", "UsageError",
+__all__ = ["ArgumentParser", "cli_entry", "shared_maps", "print_json", "progress", "UsageError",
            "check_out_dir", "check_map_file", "write_trinary"]
 
 
@@ -39,6 +39,13 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())} "
                      f"(see '{self.prog} --help')\n")
+
+
+def shared_maps() -> Path:
+    """The development maps: ``$REMMERG_MAPS``, else ``../shared/maps`` beside the
+    repository (where the benchmarks and tests expect them)."""
+    env = os.environ.get("REMMERG_MAPS")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "maps"
 
 
 def check_out_dir(path: Path | None, option: str = "--out") -> None:
