@@ -51,7 +51,7 @@ from .evalim import EvalResult, PairEvaluator
 from .events import Event
 from .features import refine
 from .grid import OccupancyGrid
-from .merger import LocalMerger, get_merger
+from .merger import Candidate, LocalMerger, MergeResult, get_merger
 from .render import render_global
 from .transform import Rigid2D
 from .tree import (
@@ -100,6 +100,8 @@ class Engine:
         self._versions: dict[str, int] = {}
         self._pending: list[Event] = []
         self._renders: dict[str, tuple[tuple[tuple[str, int], ...], OccupancyGrid]] = {}
+        #: Known cells of each hypothesis's two sides when the rule last judged it.
+        self._judged: dict[str, int] = {}
 
     # -- maps ---------------------------------------------------------------
     def update_map(self, map_id: str, grid: OccupancyGrid, version: int) -> bool:
@@ -232,6 +234,10 @@ class Engine:
             kw = dict(left=h.left, right=h.right, hypothesis=hid, transform=h.transform,
                       score=r.score, threshold=h.threshold, merger=h.merger)
             if r.score >= h.threshold - self.params.keep_margin:
+                refusal = self._rejudge(h, r)
+                if refusal:
+                    self._delete(hid, f"refused on new map data: {refusal}", emit, kind=PROPOSAL)
+                    continue
                 emit(self._event("evaluate", reason="holds on new map data", **kw))
                 continue
             why = f"score {r.score:.3f} < threshold {h.threshold:.3f} on new map data"
@@ -250,8 +256,34 @@ class Engine:
                 self._renders.pop(item, None)
         return r
 
-    def _delete(self, hid: str, reason: str, emit: Callable[[Event], None]) -> None:
-        out = self.tree.delete(hid, self.rejected, iteration=self.iteration, reason=reason)
+    def _known(self, h: Hypothesis) -> int:
+        return self.render(h.left).known_count() + self.render(h.right).known_count()
+
+    def _rejudge(self, h: Hypothesis, r: EvalResult) -> str:
+        """The acceptance rule's refusal of ``h`` on grown maps ("" if it holds, or
+        if its maps have not grown by ``recheck_guard`` since it was last judged)."""
+        grow = self.params.recheck_guard
+        if grow <= 0 or h.score < h.threshold:
+            return ""
+        known = self._known(h)
+        if known < (1.0 + grow) * self._judged.get(h.id, known):
+            self._judged.setdefault(h.id, known)
+            return ""
+        self._judged[h.id] = known
+        a, b = self.render(h.left), self.render(h.right)
+        rejected = [e.hyp.transform if e.hyp.left == h.left else e.hyp.transform.inverse()
+                    for e in self.rejected.for_pair(h.left, h.right)]
+        fresh = self.merger.propose(a, b, rejected, self._options)
+        mine = Candidate(h.transform, r.score, r.s_occ, r.s_free, r.overlap_cells, h.merger)
+        verdict = judge(a, b, MergeResult((mine, *fresh.candidates)),
+                        self.params.accept_rule(h.threshold),
+                        evaluate=self._evaluator(h.left, h.right).evaluate, cell=self._cell(h.left))
+        return verdict.refusal if verdict.refusal.startswith("ambiguous") else ""
+
+    def _delete(self, hid: str, reason: str, emit: Callable[[Event], None],
+                kind: str = DELETED) -> None:
+        out = self.tree.delete(hid, self.rejected, iteration=self.iteration, reason=reason,
+                               kind=kind)
         for i, h in enumerate(out.deleted):
             why = reason if i == 0 else f"depends on deleted {hid}"
             emit(self._event("delete", left=h.left, right=h.right, hypothesis=h.id,
@@ -262,6 +294,8 @@ class Engine:
                              transform=e.hyp.transform, score=e.hyp.score,
                              reason=f"a component was deleted with {hid}"))
         self.history.prune(h.id for h in out.deleted)
+        for h in out.deleted:
+            self._judged.pop(h.id, None)
 
     # -- step 3: pair selection ---------------------------------------------
     def _next_pair(self) -> tuple[str, str, str] | None:
@@ -436,6 +470,7 @@ class Engine:
             if blocker is not None:
                 self.rejected.remove(blocker.hyp.id)
             self.tree.add(h)
+            self._judged[h.id] = self._known(h)
             emit(self._event("accept", reason=f"{sep}score {score:.3f} >= {thr:.3f}", **kw))
             return True
         why = f"{sep}best candidate {score:.3f} < threshold {thr:.3f}"

@@ -61,6 +61,11 @@ class EngineParams:
 
     With ``recheck_refine`` a hypothesis that falls under its threshold is
     hill-climbed a few cells before it is deleted (False: the thesis's rule).
+    With ``recheck_guard`` > 0, a hypothesis that still passes is judged again by
+    the acceptance rule -- against a fresh proposal of its merger and the probes --
+    each time its two maps together have grown by that share of known cells since
+    it was last judged; one now refused as ambiguous is deleted with a *proposal*
+    entry (not believed, but not contradicted). 0: never (the thesis's rule).
     """
 
     hset: int = DEFAULT_HSET
@@ -76,6 +81,7 @@ class EngineParams:
     keep_margin: float = 0.0
     recheck_rejected: bool = True
     recheck_refine: bool = True
+    recheck_guard: float = 0.0
     max_rejected_per_pair: int = 16
     ambiguity: float = 0.05
     rival_cells: float = 10.0

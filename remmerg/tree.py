@@ -277,7 +277,7 @@ class HypothesisTree:
         return h
 
     def delete(self, hid: str, rejected: RejectedList | None = None, *, iteration: int = 0,
-               reason: str = "") -> DeleteOutcome:
+               reason: str = "", kind: str = DELETED) -> DeleteOutcome:
         """Delete hypothesis ``hid`` by the scenarios of thesis 3.2.2.
 
         1. ``hid`` is top-level: it is removed and goes to the rejected list.
@@ -287,6 +287,10 @@ class HypothesisTree:
         3. Rejected entries that have ``hid`` or one of the removed dependants as a
            component are dropped from the rejected list: they can no longer be
            proposed, and keeping them would refer to items that do not exist.
+
+        ``kind`` is the kind of ``hid``'s rejected entry: ``deleted`` (evidence
+        against it, the default) or ``proposal`` (no longer believed, but not
+        contradicted: re-scored on newer maps like a failed proposal).
         """
         if hid not in self._hyps:
             raise KeyError(hid)
@@ -295,7 +299,7 @@ class HypothesisTree:
         entry = dropped = None
         if rejected is not None:
             dropped = rejected.drop_involving(set(chain))
-            entry = rejected.add(deleted[0], kind=DELETED, iteration=iteration, reason=reason)
+            entry = rejected.add(deleted[0], kind=kind, iteration=iteration, reason=reason)
         return DeleteOutcome(deleted, entry, tuple(dropped or ()))
 
     # -- checks and persistence ---------------------------------------------

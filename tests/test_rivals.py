@@ -212,3 +212,42 @@ def test_the_other_fits_probe_scores_the_truth_as_the_rival():
     rival = probe_score(ev, a, b, wrong, score, AcceptRule(probe_periods=0, probe_fits=3),
                         lambda r: True)
     assert rival is not None and rival >= score - 0.05
+
+
+class FirstLookMerger(LocalMerger):
+    """Offers only ``first`` on its first call, then ``first`` and ``later``: the
+    rival a merge's first look missed."""
+
+    name = "firstlook"
+
+    def __init__(self, first: Rigid2D, later: Rigid2D) -> None:
+        self.first, self.later, self.calls = first, later, 0
+
+    def _propose(self, a: OccupancyGrid, b: OccupancyGrid, options: MergeOptions):
+        self.calls += 1
+        ev = options.evaluator(a, b).evaluate
+        ts = [self.first] if self.calls == 1 else [self.first, self.later]
+        return [Candidate.scored(t, ev(t), self.name) for t in ts]
+
+
+@pytest.mark.parametrize("grow, kept", [(0.05, False), (0.0, True)])
+def test_a_merge_found_ambiguous_on_grown_maps_is_dropped_not_condemned(grow, kept):
+    from remmerg.tree import PROPOSAL
+
+    w = aisles()
+    a = window(w, 0, 240)
+    truth = Rigid2D(6.0, 0.0, 0.0)
+    wrong = Rigid2D(PERIOD * RES, 0.0, 0.0) @ truth
+    engine = Engine(EngineParams(merger="firstlook", probe_rivals=False, accept_overlap=0.0,
+                                 recheck_guard=grow), FirstLookMerger(wrong, truth))
+    engine.update_map("A", a, 0)
+    engine.update_map("B", window(w, 60, 140, frame_x=6.0), 0)
+    engine.iterate()
+    assert engine.summary()["largest"] == 2  # accepted on the first look
+    engine.update_map("B", window(w, 60, 160, frame_x=6.0), 1)  # known cells of both: +6 %
+    events = engine.iterate()
+    assert (engine.summary()["largest"] == 2) == kept
+    if not kept:
+        gone = [e for e in events if e.kind == "delete"]
+        assert gone and "refused on new map data: ambiguous" in gone[0].reason
+        assert [e.kind for e in engine.rejected.for_pair("A", "B")] == [PROPOSAL]
