@@ -379,6 +379,7 @@ class Engine:
         rule = self.params.accept_rule(thr)
         extra: list[tuple[Rigid2D, float, int]] = []
         if best.score >= thr and rule.ambiguity > 0:
+            extra += self._doubted(left, right, thr - rule.ambiguity)
             won = best.merger or res.merger or self.merger.name
             for name in self.params.rival_mergers:
                 if name != won:
@@ -390,6 +391,18 @@ class Engine:
                         cell=self._cell(left))
         return self._decide(left, right, best.transform, best.score, thr,
                             best.merger or res.merger or self.merger.name, "", emit, verdict)
+
+    def _doubted(self, left: str, right: str, floor: float) -> list[tuple[Rigid2D, float, int]]:
+        """Proposal entries of the pair still scoring >= ``floor`` (placements dropped
+        as ambiguous, or just under the threshold): the merger skips them, but they
+        remain rivals of any other placement. Their overlap passed when they were
+        made, so it is not counted again (a huge count)."""
+        out = []
+        for e in self.rejected.for_pair(left, right):
+            if e.kind == PROPOSAL and e.hyp.score >= floor:
+                t = e.hyp.transform if e.hyp.left == left else e.hyp.transform.inverse()
+                out.append((t, e.hyp.score, 1 << 62))
+        return out
 
     def _attempt_component(self, x: str, y: str, sub: str, sig: str,
                            emit: Callable[[Event], None]) -> bool:

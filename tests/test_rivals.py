@@ -251,3 +251,6 @@ def test_a_merge_found_ambiguous_on_grown_maps_is_dropped_not_condemned(grow, ke
         gone = [e for e in events if e.kind == "delete"]
         assert gone and "refused on new map data: ambiguous" in gone[0].reason
         assert [e.kind for e in engine.rejected.for_pair("A", "B")] == [PROPOSAL]
+        # The merger now skips the dropped placement, but it still rivals the truth.
+        fails = [e for e in events if e.kind == "fail"]
+        assert fails and "ambiguous" in fails[-1].reason
