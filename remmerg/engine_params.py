@@ -65,7 +65,8 @@ class EngineParams:
     the acceptance rule -- against a fresh proposal of its merger and the probes --
     each time its two maps together have grown by that share of known cells since
     it was last judged; one now refused as ambiguous is deleted with a *proposal*
-    entry (not believed, but not contradicted). 0: never (the thesis's rule).
+    entry (not believed, but not contradicted); default 0.05 (every 5 % of growth).
+    0: never (the thesis's rule; round 2 of docs/bench/merge.md).
     """
 
     hset: int = DEFAULT_HSET
@@ -81,7 +82,7 @@ class EngineParams:
     keep_margin: float = 0.0
     recheck_rejected: bool = True
     recheck_refine: bool = True
-    recheck_guard: float = 0.0
+    recheck_guard: float = 0.05
     max_rejected_per_pair: int = 16
     ambiguity: float = 0.05
     rival_cells: float = 10.0

@@ -114,7 +114,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, make_bad, needle):
 def test_bad_options_exit_2(tmp_path, capsys):
     good = write_map(crop("A", 0, 30), tmp_path / "A.yaml")
     for extra in (["--threshold", "2"], ["--merger", "nope"], ["--steps", "-1"],
-                  ["--ambiguity", "-1"]):
+                  ["--ambiguity", "-1"], ["--recheck-guard", "-0.1"], ["--recheck-guard", "nan"]):
         assert cmd_merge.main([str(good), *extra]) == 2
     assert cmd_merge.main([str(good), str(good), "--merger", "grid"]) == 2  # same robot twice
     with pytest.raises(SystemExit) as exc:

@@ -101,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--accept-overlap", type=float, default=EngineParams().accept_overlap,
                    metavar="F", help="refuse a merge sharing less than F of the smaller map "
                    f"(default {EngineParams().accept_overlap}; 0: the thesis's rule)")
+    p.add_argument("--recheck-guard", type=float, default=EngineParams().recheck_guard,
+                   metavar="G", help="judge a passing hypothesis again by the acceptance rule "
+                   "each time its maps grew by G of their known cells; an ambiguous one is "
+                   f"dropped (default {EngineParams().recheck_guard}; 0: never, the thesis's rule)")
     p.add_argument("--t-max", type=float, default=None, metavar="S",
                    help="time per iteration for merging; attempts = S / mean merge time, "
                         "clamped to [n-1, n(n-1)/2] (default: n-1 attempts)")
@@ -160,6 +164,8 @@ def parse_config(argv: list[str] | None) -> MergeConfig:
     _check(0.0 <= a.ambiguity <= 1.0, f"--ambiguity must lie in [0, 1], got {a.ambiguity}")
     _check(0.0 <= a.accept_overlap <= 1.0,
            f"--accept-overlap must lie in [0, 1], got {a.accept_overlap}")
+    _check(math.isfinite(a.recheck_guard) and a.recheck_guard >= 0,
+           f"--recheck-guard must be >= 0, got {a.recheck_guard}")
     merger = a.merger or default_merger()
     _check(merger in available_mergers(),
            f"unknown merger {merger!r}; available: {', '.join(available_mergers())}")
@@ -173,7 +179,7 @@ def parse_config(argv: list[str] | None) -> MergeConfig:
     params = EngineParams(hset=a.hset, d_max=a.dmax, threshold=a.threshold, adaptive=a.adaptive,
                           component_merging=a.component_merging, t_max=a.t_max,
                           merger=merger, seed=a.seed, ambiguity=a.ambiguity,
-                          accept_overlap=a.accept_overlap)
+                          accept_overlap=a.accept_overlap, recheck_guard=a.recheck_guard)
     return MergeConfig(robots, a.steps, params, a.out, a.log, a.json, a.quiet)
 
 
