@@ -149,15 +149,16 @@ class Engine:
         the re-evaluation step and after every accepted merge, so a caller (the
         merger node) can publish the tree while a long iteration runs; the
         engine's decisions do not depend on it. ``should_stop``, if given, is asked
-        after the re-evaluation and after every merge attempt; when it returns
-        True the iteration ends there (the remaining attempts wait for the next
-        one), so a caller can take in new maps without waiting for a long
-        iteration.
+        before each re-judging (``recheck_guard``), after the re-evaluation and
+        after every merge attempt; when it returns True the iteration ends there
+        (the remaining attempts wait for the next one, a re-judging for the
+        hypothesis's next re-evaluation), so a caller can take in new maps without
+        waiting for a long iteration.
         """
         self.iteration += 1
         events, self._pending = self._pending, []
         emit = events.append
-        self._reevaluate(emit)
+        self._reevaluate(emit, should_stop)
         if progress is not None:
             progress(events)
         n = len(self._top())
@@ -218,7 +219,8 @@ class Engine:
         return Event(kind, self.iteration, **kw)
 
     # -- step 2: re-evaluation and deletion -----------------------------------
-    def _reevaluate(self, emit: Callable[[Event], None]) -> None:
+    def _reevaluate(self, emit: Callable[[Event], None],
+                    should_stop: Callable[[], bool] | None = None) -> None:
         for hid in self.tree.bottom_up():
             if hid not in self.tree.hypotheses or not self._available(hid):
                 continue
@@ -234,7 +236,10 @@ class Engine:
             kw = dict(left=h.left, right=h.right, hypothesis=hid, transform=h.transform,
                       score=r.score, threshold=h.threshold, merger=h.merger)
             if r.score >= h.threshold - self.params.keep_margin:
-                refusal = self._rejudge(h, r)
+                # Re-judging costs a local merge: when the caller wants the
+                # iteration over, it waits for the next re-evaluation (still due).
+                stop = should_stop is not None and should_stop()
+                refusal = "" if stop else self._rejudge(h, r)
                 if refusal:
                     self._delete(hid, f"refused on new map data: {refusal}", emit, kind=PROPOSAL)
                     continue

@@ -249,6 +249,15 @@ def speed(args: argparse.Namespace) -> dict[str, float]:
     t0 = time.perf_counter()
     eng.iterate()
     t_idle = time.perf_counter() - t0
+    # The same, with every hypothesis due for re-judging (as if its maps had grown
+    # by recheck_guard): a fresh local merge and the probes for each.
+    eng._judged = dict.fromkeys(eng.tree.hypotheses, 1)
+    for name, g in maps.items():
+        eng.update_map(name, g.with_logodds(g.logodds * 1.02), 2)
+    t0 = time.perf_counter()
+    events = eng.iterate()
+    t_rejudge = time.perf_counter() - t0
+    dropped = sum(e.kind == "delete" for e in events)
     fresh = Engine(EngineParams(merger=args.merger))
     for name, g in maps.items():
         fresh.update_map(name, g, 0)
@@ -258,6 +267,7 @@ def speed(args: argparse.Namespace) -> dict[str, float]:
     attempts = sum(e.kind == "propose" for e in events)
     accepted = sum(e.kind == "accept" for e in events)
     return {"reevaluate_15_s": t_reeval, "kept": kept, "idle_s": t_idle,
+            "rejudge_15_s": t_rejudge, "rejudge_dropped": dropped,
             "first_iteration_s": t_first, "attempts": attempts, "accepted": accepted,
             "local_merge_s": fresh.t_lok or 0.0}
 
@@ -384,6 +394,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| iteration re-evaluating a full tree (15 hypotheses, {sp['kept']} held) after "
               f"every map changed | {sp['reevaluate_15_s']:.2f} |")
         print(f"| iteration with nothing changed | {sp['idle_s']:.4f} |")
+        print(f"| iteration re-evaluating and re-judging the full tree (fresh local merge + "
+              f"probes each; {sp['rejudge_dropped']} dropped) | {sp['rejudge_15_s']:.2f} |")
         print(f"| first iteration from 16 lone maps: {sp['attempts']} attempts, "
               f"{sp['accepted']} accepted | {sp['first_iteration_s']:.2f} |")
         print(f"| running mean of one local merge ({args.merger}), t_lok | "
