@@ -207,9 +207,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="seconds to look for other mergers and the latest tree at start")
     p.add_argument("--idle", type=float, default=5.0,
                    help="iterate at least this often (s) even without new data")
-    p.add_argument("--map-wait", type=float, default=0.25,
+    p.add_argument("--map-wait", type=float, default=os.environ.get("REMMERG_MAP_WAIT", "0.25"),
                    help="end a running iteration early once a new map version waited this long (s); "
-                        "needs an engine with the should_stop hook (default 0.25)")
+                        "needs an engine with the should_stop hook (default 0.25; env REMMERG_MAP_WAIT)")
     p.add_argument("--status", type=Path, default=None, help="write a JSON status file here")
     p.add_argument("--partial-trees", choices=("on", "off"),
                    default=os.environ.get("REMMERG_PARTIAL_TREES", "on"),

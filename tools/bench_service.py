@@ -12,7 +12,8 @@ viewer. For every robot map version it measures
 
 plus the bytes of each map message (and what raw float32 cells would weigh), and
 the merger's CPU time per iteration (from /proc: user + system time of the merger
-process over its iteration count). The first ``--warmup`` seconds are skipped.
+process over its iteration count), and how many iterations the merger ended early
+for a new map (``--map-wait``; only with an engine that has the ``should_stop`` hook). The first ``--warmup`` seconds are skipped.
 All processes share this machine's two cores, so latencies include queueing
 behind the merger's work: they are what a fleet of this size sees here.
 """
@@ -126,6 +127,7 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
             cpu = _cpu_seconds(merger_pid) - (cpu0 or 0.0)
             iters = _iterations(work) - it0
             errors = _iterations(work, "iteration_errors")
+            stopped = _iterations(work, "stopped_early")
     finally:
         launcher.stop_all()
     last = probe.last_tree
@@ -133,9 +135,11 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
             "bytes_p50": _pct([float(s) for s in probe.sizes], 0.5),
             "raw_p50": _pct([float(s) for s in probe.raw], 0.5),
             "tree_p50": _pct(probe.to_tree, 0.5), "tree_p95": _pct(probe.to_tree, 0.95),
+            "tree_max": max(probe.to_tree, default=float("nan")),
             "map_p50": _pct(probe.to_map, 0.5), "map_p95": _pct(probe.to_map, 0.95),
             "iterations": iters, "cpu_per_iter": cpu / iters if iters else float("nan"),
             "merger_cpu_share": cpu / duration, "trees": probe.trees, "errors": errors,
+            "stopped_early": stopped,
             "load": float(Path("/proc/loadavg").read_text().split()[0]),
             "largest": None if last is None else last.largest}
 
@@ -148,17 +152,18 @@ def _iterations(work: Path, field: str = "iterations") -> int:
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
-    head = ("| robots | partial trees | map updates | reflected | bytes/update p50 (raw f32) | to tree p50 / p95 (s) "
-            "| to global map p50 / p95 (s) | merger CPU / iteration (ms) | merger CPU share | "
-            "trees | largest | failed iterations | load avg |")
-    lines = [head, "|" + "---|" * 13]
+    head = ("| robots | partial trees | map wait (s) | map updates | reflected | bytes/update p50 (raw f32) "
+            "| to tree p50 / p95 / max (s) | to global map p50 / p95 (s) | merger CPU / iteration (ms) "
+            "| merger CPU share | trees | largest | failed iterations | stopped early | load avg |")
+    lines = [head, "|" + "---|" * 15]
     for r in rows:
         lines.append(
-            f"| {r['robots']} | {r.get('partial', 'on')} | {r['updates']} | {r['reflected']} | {r['bytes_p50']:.0f} "
-            f"({r['raw_p50']:.0f}) | {r['tree_p50']:.2f} / {r['tree_p95']:.2f} | "
+            f"| {r['robots']} | {r.get('partial', 'on')} | {r.get('map_wait', '-')} | {r['updates']} | "
+            f"{r['reflected']} | {r['bytes_p50']:.0f} ({r['raw_p50']:.0f}) | "
+            f"{r['tree_p50']:.2f} / {r['tree_p95']:.2f} / {r['tree_max']:.2f} | "
             f"{r['map_p50']:.2f} / {r['map_p95']:.2f} | {1000 * r['cpu_per_iter']:.0f} | "
             f"{100 * r['merger_cpu_share']:.0f} % | {r['trees']} | {r['largest']} | "
-            f"{r['errors']} | {r['load']:.1f} |")
+            f"{r['errors']} | {r['stopped_early']} | {r['load']:.1f} |")
     return "\n".join(lines)
 
 
@@ -203,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print the rows as JSON too")
     p.add_argument("--compare", action="store_true",
                    help="run each size with the merger's partial trees off, then on")
+    p.add_argument("--map-wait", default=None, metavar="S[,S...]",
+                   help="the merger's --map-wait (env REMMERG_MAP_WAIT); several values: one run each")
     p.add_argument("--codec", nargs="*", type=Path, default=None, metavar="MAP.yaml",
                    help="only the wire-size table of these maps (default: ../shared/maps)")
     a = p.parse_args(argv)
@@ -214,12 +221,16 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows = []
     modes = ("off", "on") if a.compare else (os.environ.get("REMMERG_PARTIAL_TREES", "on"),)
+    waits = a.map_wait.split(",") if a.map_wait else [os.environ.get("REMMERG_MAP_WAIT", "0.25")]
     for n in (int(x) for x in a.robots.split(",")):
-        for mode in modes:
-            print(f"bench service: {n} robots, partial trees {mode} ...", file=sys.stderr, flush=True)
+        for mode, wait in ((m, w) for m in modes for w in waits):
+            print(f"bench service: {n} robots, partial trees {mode}, map wait {wait} ...",
+                  file=sys.stderr, flush=True)
             os.environ["REMMERG_PARTIAL_TREES"] = mode  # read by the merger process
+            os.environ["REMMERG_MAP_WAIT"] = str(float(wait))
             rows.append({**run_size(n, duration=a.duration, warmup=a.warmup, speed=a.speed,
-                                    t_max=a.t_max, world=a.world), "partial": mode})
+                                    t_max=a.t_max, world=a.world), "partial": mode,
+                         "map_wait": wait})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)  # kept should a later size fail
     print(_table(rows))
     if a.json:
