@@ -152,7 +152,10 @@ class _Search:
                 hough_spectrum(self.vb.pocc_pts, self.sres, nb, highpass=hp))
 
     def raw_candidates(self, hs_a: FloatArray, rotations: list[float]) -> FloatArray:
-        """(C, 3) poses (x, y, yaw) from the projection correlations of each rotation."""
+        """(C, 3) poses (x, y, yaw) from the projection correlations of each rotation.
+
+        Each rotation is also taken + pi (its twin shares the correlation's DFT).
+        """
         p = self.params
         phi = float(np.argmax(hs_a)) * math.pi / len(hs_a)
         u = np.array([math.cos(phi), math.sin(phi)])
@@ -162,29 +165,58 @@ class _Search:
         field = WallField(self.va, self.vb.pocc_pts, p.correlation_cells)
         out = []
         for yaw0 in rotations:
-            yaw, pb = self._best_turn(field, yaw0)
-            tu = projection_offsets(pa @ u, pb @ u, self.sres, peaks=p.translation_peaks, highpass=hp)
-            tv = projection_offsets(pa @ v, pb @ v, self.sres, peaks=p.translation_peaks, highpass=hp)
-            for du in tu:
-                for dv in tv:
-                    t = du * u + dv * v
+            for yaw, pb, corr, lo_b in self._best_turns(field, yaw0):
+                tu = projection_offsets(pa @ u, pb @ u, self.sres, peaks=p.translation_peaks, highpass=hp)
+                tv = projection_offsets(pa @ v, pb @ v, self.sres, peaks=p.translation_peaks, highpass=hp)
+                for du in tu:
+                    for dv in tv:
+                        t = du * u + dv * v
+                        out.append((t[0], t[1], yaw))
+                for t in field.peak_offsets(corr, lo_b, p.correlation_peaks):
                     out.append((t[0], t[1], yaw))
-            for t in field.offsets(pb, p.correlation_peaks):
-                out.append((t[0], t[1], yaw))
         return np.array(out, np.float64).reshape(-1, 3)
 
-    def _best_turn(self, field: WallField, yaw: float) -> tuple[float, FloatArray]:
-        """The rotation near ``yaw`` (within ``turn_search_deg``) whose wall correlation peaks highest."""
-        best = (-np.inf, yaw, np.zeros((0, 2)))
-        span = self.params.turn_search_deg
-        steps = np.linspace(-span, span, 2 * self.params.turn_search_steps + 1) if span > 0 else [0.0]
-        for d in steps:
-            y = yaw + math.radians(float(d))
-            pb = Rigid2D(0.0, 0.0, y).apply(self.vb.pocc_pts)
-            peak = float(field.correlate(pb)[0].max()) if span > 0 else 0.0
-            if peak > best[0]:
-                best = (peak, y, pb)
-        return best[1], best[2]
+    def _best_turns(self, field: WallField, yaw: float
+                    ) -> list[tuple[float, FloatArray, NDArray[np.float32], FloatArray]]:
+        """For ``yaw`` and ``yaw + pi``: the rotation within ``turn_search_deg`` whose wall
+        correlation peaks highest, as (yaw, rotated points of b, correlation, raster origin).
+
+        Each turn climbs the steps outwards from 0 on both sides and leaves a side
+        once its peak stops rising; the two turns share each step's DFT.
+        """
+        n = self.params.turn_search_steps if self.params.turn_search_deg > 0 else 0
+        delta = math.radians(self.params.turn_search_deg) / max(n, 1)
+
+        def step(i: int, want: tuple[bool, bool]) -> list[tuple[float, int, NDArray[np.float32], FloatArray] | None]:
+            """(peak, step, correlation, raster origin) of step ``i`` for the wanted turns."""
+            pb = Rigid2D(0.0, 0.0, yaw + i * delta).apply(self.vb.pocc_pts)
+            return [None if got is None else (float(got[0].max()) if n else 0.0, i, *got)
+                    for got in field.correlate_twins(pb, want)]
+
+        centre = step(0, (True, True))
+        best = list(centre)
+        for side in (1, -1):
+            last, i = list(centre), 0
+            while i + side in range(-n, n + 1):
+                i += side
+                want = (last[0] is not None, last[1] is not None)
+                if not any(want):
+                    break
+                for k, got in enumerate(step(i, want)):
+                    if got is None:
+                        continue
+                    prev, top = last[k], best[k]
+                    assert prev is not None and top is not None
+                    # A turn climbs on while its peak rises.
+                    last[k] = got if got[0] > prev[0] else None
+                    if got[0] > top[0]:
+                        best[k] = got
+        out = []
+        for k, entry in enumerate(best):
+            assert entry is not None
+            yk = yaw + entry[1] * delta + k * math.pi
+            out.append((yk, Rigid2D(0.0, 0.0, yk).apply(self.vb.pocc_pts), entry[2], entry[3]))
+        return out
 
     # -- 5: ranking, refinement ------------------------------------------------
     def rank(self, poses: FloatArray, options: MergeOptions) -> FloatArray:
@@ -290,8 +322,7 @@ class HoughMerger(LocalMerger):
                                        f"(Hough line structure {ls:.2f} < {p.min_line_structure})",
                                    self.name, stats)
         rots = rotation_candidates(hs_a, hs_b, peaks=p.rotation_peaks, ratio=p.rotation_peak_ratio)
-        yaws = [y + math.radians(d) for r, _ in rots for y in (r, r + math.pi)
-                for d in p.yaw_offsets_deg]
+        yaws = [r + math.radians(d) for r, _ in rots for d in p.yaw_offsets_deg]
         lap("spectra")
         raw = search.raw_candidates(hs_a, yaws)
         if len(raw) == 0:
@@ -306,7 +337,7 @@ class HoughMerger(LocalMerger):
         lap("refine")
         cands = self._score(a, b, refined, options, search, start)
         lap("evalim")
-        stats.update(laps, rotations=float(len(yaws)), raw_candidates=float(len(raw)),
+        stats.update(laps, rotations=float(2 * len(yaws)), raw_candidates=float(len(raw)),
                      evaluated=float(len(cands)), t_total=time.perf_counter() - start)
         return MergeResult(tuple(cands), "", self.name, stats)
 

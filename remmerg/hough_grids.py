@@ -40,6 +40,10 @@ def subsample(points: FloatArray, n: int) -> FloatArray:
     return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
 
 
+#: The absent third matrix of ``cv2.gemm`` (its weight is 0).
+_NO_MAT = np.empty((0, 0), np.float32)
+
+
 class CellTable:
     """A per-cell value table of a lattice, summed at many posed point sets at once."""
 
@@ -50,27 +54,42 @@ class CellTable:
         inv = lat.origin.inverse().matrix()
         self.w2p = inv[:2] / lat.resolution
 
-    def sums(self, pts: FloatArray, poses: FloatArray, chunk: int = 64) -> FloatArray:
+    def sums(self, pts: FloatArray, poses: FloatArray, chunk: int = 128) -> FloatArray:
         """For each pose (x, y, yaw), the sum of the table at the posed points (M, 2)."""
         out = np.zeros(len(poses))
-        px = pts[:, 0].astype(np.float32)[None]
-        py = pts[:, 1].astype(np.float32)[None]
+        if len(pts) == 0 or len(poses) == 0:
+            return out
+        f32 = np.float32
+        # Homogeneous points (3, M): every pose's pixel coordinates are one product.
+        hom = np.vstack([pts.T.astype(f32), np.ones((1, len(pts)), f32)])
         a, off = self.w2p[:, :2], self.w2p[:, 2]
+        stride = self.cols + 2
         for i in range(0, len(poses), chunk):
             p = poses[i:i + chunk]
             c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-            # pixel = A (R q + t) + off, folded into one affine map per pose.
-            m00, m01 = a[0, 0] * c + a[0, 1] * s, -a[0, 0] * s + a[0, 1] * c
-            m10, m11 = a[1, 0] * c + a[1, 1] * s, -a[1, 0] * s + a[1, 1] * c
-            ox = a[0, 0] * p[:, 0] + a[0, 1] * p[:, 1] + off[0]
-            oy = a[1, 0] * p[:, 0] + a[1, 1] * p[:, 1] + off[1]
-            f32 = np.float32
-            x = px * m00[:, None].astype(f32) + py * m01[:, None].astype(f32) + ox[:, None].astype(f32)
-            y = px * m10[:, None].astype(f32) + py * m11[:, None].astype(f32) + oy[:, None].astype(f32)
-            col = np.clip(np.floor(x), -1, self.cols).astype(np.int32) + 1
-            row = np.clip(np.floor(y), -1, self.rows).astype(np.int32) + 1
-            out[i:i + chunk] = self.flat[row * (self.cols + 2) + col].sum(axis=1)
+            # pixel = A (R q + t) + off, one affine map per pose (+ 1 for the table's border):
+            # rows 2k and 2k + 1 of m give pose k's column and row.
+            m = np.empty((2 * len(p), 3), f32)
+            m[0::2, 0] = a[0, 0] * c + a[0, 1] * s
+            m[0::2, 1] = -a[0, 0] * s + a[0, 1] * c
+            m[0::2, 2] = a[0, 0] * p[:, 0] + a[0, 1] * p[:, 1] + (off[0] + 1)
+            m[1::2, 0] = a[1, 0] * c + a[1, 1] * s
+            m[1::2, 1] = -a[1, 0] * s + a[1, 1] * c
+            m[1::2, 2] = a[1, 0] * p[:, 0] + a[1, 1] * p[:, 1] + (off[1] + 1)
+            # OpenCV's product, not numpy's: BLAS would take every core for it.
+            xy = np.asarray(cv2.gemm(m, hom, 1.0, _NO_MAT, 0.0), np.float32)
+            col = self._index(xy[0::2], self.cols + 1)
+            row = self._index(xy[1::2], self.rows + 1)
+            row *= stride
+            row += col
+            out[i:i + chunk] = np.take(self.flat, row).sum(axis=1)
         return out
+
+    @staticmethod
+    def _index(v: NDArray[np.float32], top: int) -> NDArray[np.int32]:
+        """floor(v) clipped to [0, top]: truncation is floor for v >= 0, and any v < 0 clips to 0."""
+        i = v.astype(np.int32)
+        return np.clip(i, 0, top, out=i)
 
 
 @dataclass
@@ -145,15 +164,41 @@ class WallField:
 
     def correlate(self, pb: FloatArray) -> tuple[NDArray[np.float32], FloatArray]:
         """Correlation of points ``pb`` (b rotated) with a's field, and pb's raster origin."""
-        lo_b = pb.min(axis=0)
-        img = self._raster(pb, lo_b).astype(np.float32)
-        corr = cv2.idft(cv2.mulSpectrums(self.dft, cv2.dft(img), 0, conjB=True),
-                        flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
-        return np.asarray(corr, np.float32), lo_b
+        first, _ = self.correlate_twins(pb, (True, False))
+        assert first is not None
+        return first
+
+    def correlate_twins(self, pb: FloatArray, want: tuple[bool, bool] = (True, True)) -> tuple[
+            tuple[NDArray[np.float32], FloatArray] | None, tuple[NDArray[np.float32], FloatArray] | None]:
+        """Correlations with a's field of ``pb`` and of its half-turn twin ``-pb``.
+
+        Each comes with its raster origin (None where ``want`` says so). The twin's
+        raster is pb's raster flipped about its extent ``J`` (cells), whose DFT is a
+        phase-shifted conjugate of pb's: its correlation is the convolution with
+        pb's raster, rolled by ``J``, so both turns cost one forward DFT.
+        """
+        lo_b = pb.min(axis=0) if len(pb) else np.zeros(2)
+        spec = cv2.dft(self._raster(pb, lo_b).astype(np.float32))
+        flags = cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE
+        first = twin = None
+        if want[0]:
+            corr = cv2.idft(cv2.mulSpectrums(self.dft, spec, 0, conjB=True), flags=flags)
+            first = (np.asarray(corr, np.float32), lo_b)
+        if want[1]:
+            # floor((-p - lo')/cell) = J - floor((p - lo)/cell) for lo' = -(lo + (J + 1) cell).
+            jx, jy = (np.floor((pb.max(axis=0) - lo_b) / self.cell).astype(np.int64) if len(pb)
+                      else np.zeros(2, np.int64))
+            conv = cv2.idft(cv2.mulSpectrums(self.dft, spec, 0, conjB=False), flags=flags)
+            corr_t = np.roll(np.asarray(conv, np.float32), (-int(jy), -int(jx)), axis=(0, 1))
+            twin = (corr_t, -(lo_b + (np.array([jx, jy], np.float64) + 1) * self.cell))
+        return first, twin
 
     def offsets(self, pb: FloatArray, peaks: int) -> FloatArray:
         """Translations (k, 2) placing points ``pb`` on a's walls, best first."""
-        corr, lo_b = self.correlate(pb)
+        return self.peak_offsets(*self.correlate(pb), peaks)
+
+    def peak_offsets(self, corr: NDArray[np.float32], lo_b: FloatArray, peaks: int) -> FloatArray:
+        """Translations (k, 2) at the ``peaks`` best local maxima of a correlation."""
         local_max = corr >= cv2.dilate(corr, np.ones((5, 5), np.uint8))
         cand = np.flatnonzero(local_max & (corr > 0))
         top = cand[np.argsort(-corr.ravel()[cand], kind="stable")[:peaks]]

@@ -1,0 +1,96 @@
+"""The Hough merger's fast internals agree with the plain computations they replace."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from remmerg.grid import Lattice
+from remmerg.hough_grids import CellTable, MapView, WallField
+from remmerg.transform import Rigid2D
+
+
+def _brute_sums(values: np.ndarray, lat: Lattice, pts: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    out = []
+    for x, y, yaw in poses:
+        rc = lat.world_to_cell(Rigid2D(x, y, yaw).apply(pts))
+        ok = lat.contains(rc)
+        out.append(float(values[rc[ok, 0], rc[ok, 1]].sum()))
+    return np.array(out)
+
+
+def test_cell_table_sums_match_a_point_by_point_lookup():
+    rng = np.random.default_rng(3)
+    values = rng.random((60, 90)).astype(np.float32)
+    lat = Lattice((60, 90), 0.05, Rigid2D(1.0, -2.0, 0.4))
+    # Points inside and well outside the lattice, off the cell centres.
+    rc = np.stack([rng.uniform(-20, 80, 500), rng.uniform(-20, 110, 500)], axis=1)
+    pts = lat.cell_to_world(rc[:, 0], rc[:, 1]).reshape(-1, 2)
+    poses = np.c_[rng.normal(0, 0.5, (150, 2)), rng.normal(0, 0.2, 150)]
+    got = CellTable(values, lat).sums(pts, poses)
+    want = _brute_sums(values, lat, pts, poses)
+    # float32 pixel coordinates: a point may fall on the other side of a cell edge.
+    assert np.abs(got - want).max() <= 2.0
+    assert np.abs(got - want).mean() < 0.05
+
+
+def test_cell_table_sums_of_nothing_are_zero():
+    t = CellTable(np.ones((4, 4)), Lattice((4, 4), 1.0))
+    assert t.sums(np.zeros((0, 2)), np.zeros((3, 3))).tolist() == [0.0, 0.0, 0.0]
+    assert t.sums(np.zeros((5, 2)), np.zeros((0, 3))).shape == (0,)
+
+
+def _walls_view(rng: np.random.Generator) -> MapView:
+    occ = np.zeros((80, 100), bool)
+    occ[10, 5:90] = occ[70, 5:90] = occ[10:71, 5] = occ[10:71, 89] = True
+    occ[30:50, 40] = occ[50, 40:70] = True
+    occ[rng.integers(0, 80, 40), rng.integers(0, 100, 40)] = True
+    free = np.zeros_like(occ)
+    free[11:70, 6:89] = True
+    free &= ~occ
+    lat = Lattice(occ.shape, 0.05)
+    return MapView(lat, lat, occ, occ, free)
+
+
+def _best_offset(field: WallField, corr: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    return field.peak_offsets(corr, lo, 1)[0]
+
+
+def test_twin_correlation_equals_correlating_the_half_turn():
+    rng = np.random.default_rng(5)
+    va = _walls_view(rng)
+    pb = Rigid2D(0.0, 0.0, 0.3).apply(va.pocc_pts[::2])
+    field = WallField(va, pb, 160)
+    (c0, lo0), twin = field.correlate_twins(pb)
+    assert twin is not None
+    c1, lo1 = twin
+    # The twin is exactly the correlation of -pb rasterised from the twin's origin (nudged
+    # inwards: b's extreme points lie exactly on a cell edge there) ...
+    img = field._raster(-pb, lo1 + 1e-6 * field.cell).astype(np.float32)
+    assert img.sum() == field._raster(pb, lo0).sum()
+    direct = cv2.idft(cv2.mulSpectrums(field.dft, cv2.dft(img), 0, conjB=True),
+                      flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
+    assert np.abs(c1 - direct).max() < 1e-3 * np.abs(direct).max() + 1e-3, np.abs(c1 - direct).max()
+    # The first of the twins is the plain correlation.
+    plain, lo_p = field.correlate(pb)
+    assert np.array_equal(c0, plain) and np.array_equal(lo0, lo_p)
+    # Only the wanted twin is computed.
+    first, second = field.correlate_twins(pb, (False, True))
+    assert first is None and second is not None and np.array_equal(second[0], c1)
+
+
+def test_twin_offset_puts_the_half_turned_walls_back():
+    rng = np.random.default_rng(7)
+    va = _walls_view(rng)
+    truth = Rigid2D(0.8, -0.3, math.pi + 0.2)
+    # b's points are a's walls seen from another frame: truth maps them back onto a.
+    pts_b = truth.inverse().apply(va.pocc_pts)
+    field = WallField(va, pts_b, 200)
+    # Rotated by the non-flipped part of the turn, the half-turn twin is the truth.
+    pb = Rigid2D(0.0, 0.0, truth.yaw - math.pi).apply(pts_b)
+    _, twin = field.correlate_twins(pb)
+    assert twin is not None
+    t = _best_offset(field, *twin)
+    assert np.hypot(*(t - np.array([truth.x, truth.y]))) <= 1.5 * field.cell
