@@ -30,6 +30,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from .correlation import sharpen
+from .features import map_view
 from .grid import OccupancyGrid
 from .merger import (
     Candidate,
@@ -42,7 +44,7 @@ from .merger import (
 )
 from .transform import Rigid2D
 
-__all__ = ["AutoMerger", "DEFAULT_ORDER"]
+__all__ = ["AutoMerger", "DEFAULT_ORDER", "sharpen_best"]
 
 #: Cheapest first (``tools/bench mergers``, docs/bench/mergers.md): with its
 #: correlation sharpening, features first also found more pairs than hough first.
@@ -58,6 +60,48 @@ AGREE_DEGREES = 2.0
 #: feature RANSAC inliers had its best feature candidate right (39 of 39), so
 #: other mergers could only add time and wrong candidates there.
 DEFAULT_TRUST: dict[str, tuple[str, float]] = {"features": ("inliers", 20.0)}
+
+#: The pooled best is sharpened by full-resolution wall-field correlation; the
+#: sharpened pose replaces it unless its EvaLIM is lower by more than this.
+DEFAULT_SHARPEN_MARGIN = 0.03
+#: Best candidates below this EvaLIM are not sharpened (no merge either way).
+SHARPEN_FLOOR = 0.85
+
+
+def sharpen_best(a: OccupancyGrid, b: OccupancyGrid, pool: Sequence[Candidate],
+                 options: MergeOptions, margin: float = DEFAULT_SHARPEN_MARGIN,
+                 floor: float = SHARPEN_FLOOR) -> list[Candidate]:
+    """``pool`` with its best candidate moved to the best full-resolution wall-field
+    correlation nearby (:func:`remmerg.correlation.sharpen`).
+
+    EvaLIM is flat within about d_max cells and, on drifted maps, often peaks a
+    few cells off the truth; the wall fields' correlation puts walls on walls to
+    a fraction of a cell. The sharpened pose replaces the best unless its EvaLIM
+    is lower by more than ``margin`` (EvaLIM still decides acceptance, on the
+    sharpened pose's own score). A best below ``floor`` is left alone: it is
+    refused either way.
+
+    Returns
+    -------
+    list
+        The candidates, the best one replaced (same merger name) or not.
+    """
+    out = list(pool)
+    if not out:
+        return out
+    i = max(range(len(out)), key=lambda k: out[k].score)
+    best = out[i]
+    if best.score < floor:
+        return out
+    res = min(a.resolution, b.resolution)
+    va, vb = map_view(a, res), map_view(b, res)
+    if va is None or vb is None:
+        return out
+    t = sharpen(va, vb, [best.transform])[0]
+    r = options.evaluator(a, b).evaluate(t)
+    if r.score >= best.score - margin:
+        out[i] = Candidate.scored(t, r, best.merger)
+    return out
 
 
 class AutoMerger(LocalMerger):
@@ -75,15 +119,20 @@ class AutoMerger(LocalMerger):
         ``{merger: (stats key, value)}``: a result of that merger with
         ``stats[key] >= value`` ends the search too; None: :data:`DEFAULT_TRUST`,
         ``{}``: trust only the threshold.
+    sharpen_margin
+        The pooled best is sharpened (:func:`sharpen_best`) and the sharpened pose
+        kept unless its EvaLIM is lower by more than this; None: no sharpening.
     """
 
     name = "auto"
 
     def __init__(self, order: Sequence[str] | None = None, *, stop_at_threshold: bool = True,
-                 trust: Mapping[str, tuple[str, float]] | None = None) -> None:
+                 trust: Mapping[str, tuple[str, float]] | None = None,
+                 sharpen_margin: float | None = DEFAULT_SHARPEN_MARGIN) -> None:
         self.order = tuple(order) if order is not None else None
         self.stop_at_threshold = stop_at_threshold
         self.trust = dict(DEFAULT_TRUST if trust is None else trust)
+        self.sharpen_margin = sharpen_margin
         self._rejected: tuple[Rigid2D, ...] = ()
 
     def mergers(self) -> list[str]:
@@ -157,6 +206,10 @@ class AutoMerger(LocalMerger):
                 break
         if not pool:
             return MergeResult((), "; ".join(reasons), self.name, stats)
+        if self.sharpen_margin is not None:
+            t0 = time.perf_counter()
+            pool = sharpen_best(a, b, pool, options, self.sharpen_margin)
+            stats["time_sharpen"] = time.perf_counter() - t0
         best = max(pool, key=lambda c: c.score)
         stats["best_index"] = float(names.index(best.merger)) if best.merger in names else -1.0
         return MergeResult(tuple(pool), "", self.name, stats)

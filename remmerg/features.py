@@ -355,6 +355,8 @@ class FeatureMerger(LocalMerger):
         self.polish_margin = 0.03
         #: Maps up to this size (cells) get the full-resolution correlation sharpening.
         self.sharpen_cells = 400
+        #: A sharpened pose is kept unless its EvaLIM is lower by more than this.
+        self.sharpen_margin = 0.0
         if detector not in ("orb", "sift"):
             raise ValueError(f"detector must be 'orb' or 'sift', got {detector!r}")
         self.detector, self.n_features = detector, n_features
@@ -371,7 +373,8 @@ class FeatureMerger(LocalMerger):
             if c.score >= 0.85:
                 t = sharpen(va, vb, [c.transform])[0]
                 r = evaluate(t)
-                out[i] = Candidate.scored(t, r, self.name) if r.score >= c.score else c
+                keep = r.score >= c.score - self.sharpen_margin
+                out[i] = Candidate.scored(t, r, self.name) if keep else c
         return out
 
     def _propose(self, a: OccupancyGrid, b: OccupancyGrid,

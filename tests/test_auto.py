@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 from test_features import RES, assert_close, make_pair, room
 
-from remmerg.auto import AutoMerger
+from remmerg.auto import AutoMerger, sharpen_best
 from remmerg.grid import FREE, OCCUPIED, OccupancyGrid
-from remmerg.merger import MergeOptions, available_mergers, get_merger
+from remmerg.merger import Candidate, MergeOptions, available_mergers, get_merger
+from remmerg.transform import Rigid2D
 
 
 def test_auto_is_registered_with_the_others() -> None:
@@ -95,3 +97,36 @@ def test_two_mergers_that_agree_end_the_search() -> None:
     # The same deterministic merger twice agrees with itself: the third never runs.
     result = AutoMerger(("features", "features", "correlation"), trust={}).propose(a, b, (), strict)
     assert result.stats["ran"] == 2.0 and "time_correlation" not in result.stats
+
+
+def _offset_candidate(a: OccupancyGrid, b: OccupancyGrid, truth: Rigid2D) -> Candidate:
+    """The truth moved by 2 cells and 0.8 degrees, scored by EvaLIM."""
+    off = Rigid2D(2 * RES, -RES, math.radians(0.8)) @ truth
+    return Candidate.scored(off, MergeOptions().evaluator(a, b).evaluate(off), "features")
+
+
+def test_sharpen_best_moves_the_best_onto_the_walls() -> None:
+    a, b, truth = make_pair(room("curved"), 33.0, (0.5, 0.5))
+    cand = _offset_candidate(a, b, truth)
+    other = replace(cand, score=cand.score - 0.2, transform=Rigid2D(1.0, 1.0, 1.0))
+    out = sharpen_best(a, b, [other, cand], MergeOptions(), floor=0.0)
+    assert out[0] == other  # only the best is touched
+    assert out[1].merger == "features" and out[1].transform != cand.transform
+    assert_close(out[1].transform, truth, b)
+    assert out[1].score == MergeOptions().evaluator(a, b).evaluate(out[1].transform).score
+
+
+def test_sharpen_best_keeps_the_best_below_the_floor_or_when_evalim_drops() -> None:
+    a, b, truth = make_pair(room("curved"), 33.0, (0.5, 0.5))
+    cand = _offset_candidate(a, b, truth)
+    assert sharpen_best(a, b, [cand], MergeOptions(), floor=cand.score + 0.01) == [cand]
+    # A margin below zero asks EvaLIM to gain more than 1: the original stays.
+    assert sharpen_best(a, b, [cand], MergeOptions(), margin=-1.0, floor=0.0) == [cand]
+
+
+def test_auto_without_sharpening_returns_its_members_poses() -> None:
+    a, b, _ = make_pair(room("diagonal"), 75.0, (0.1, -0.3))
+    plain = AutoMerger(("features",), sharpen_margin=None).propose(a, b)
+    alone = get_merger("features").propose(a, b)
+    assert [c.as_dict() for c in plain.candidates] == [c.as_dict() for c in alone.candidates]
+    assert "time_sharpen" not in plain.stats

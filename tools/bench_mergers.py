@@ -37,7 +37,7 @@ import numpy as np
 
 from remmerg.grid import UNKNOWN, Lattice, OccupancyGrid, warp_grid
 from remmerg.mapio import read_map
-from remmerg.merger import MergeOptions, available_mergers, get_merger
+from remmerg.merger import MergeOptions, MergeResult, available_mergers, get_merger
 from remmerg.transform import Rigid2D
 
 from .common import cli_entry
@@ -59,6 +59,7 @@ class BenchConfig:
     records: Path | None
     time_map: str
     analyse: Path | None = None
+    first_seed: int = 0
 
 
 def _map_error(t: Rigid2D, truth: Rigid2D, b: OccupancyGrid) -> float:
@@ -89,13 +90,27 @@ def _judge(t: Rigid2D | None, truth: Rigid2D, a: OccupancyGrid, b: OccupancyGrid
             "cells": d / cell, "deg": deg, "map_cells": mc}
 
 
+def _rule_verdict(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult) -> dict[str, Any]:
+    """The project's acceptance rule (``remmerg.acceptance.judge``, default rule) on the
+    result: ``{"rule_accepted", "rule_reason"}``; empty when that module is absent."""
+    try:
+        from remmerg.acceptance import judge
+    except ImportError:
+        return {}
+    if not result:
+        return {"rule_accepted": False, "rule_reason": result.reason}
+    v = judge(a, b, result)
+    return {"rule_accepted": bool(v.accepted), "rule_reason": str(v.reason),
+            "rule_rival": v.rival}
+
+
 def _pairs(cfg: BenchConfig) -> list[dict[str, Any]]:
     opts = MergeOptions()
     out = []
     yamls = sorted(cfg.maps.glob("*/*.yaml"))
     for yi, y in enumerate(yamls):
         world = read_map(y)
-        for seed in range(cfg.seeds):
+        for seed in range(cfg.first_seed, cfg.first_seed + cfg.seeds):
             fleet = make_fleet(world, cfg.robots, seed=seed, duration=cfg.duration, stages=1)
             names = sorted(fleet.maps)
             for i, na in enumerate(names):
@@ -112,12 +127,13 @@ def _pairs(cfg: BenchConfig) -> list[dict[str, Any]]:
                         "cell": max(a.resolution, b.resolution),
                         "b_centre": _known_centre(b), "mergers": {}}
                     for name in cfg.mergers:
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         r = get_merger(name).propose(a, b, (), opts)
-                        dt = time.perf_counter() - t0
+                        dt, dc = time.perf_counter() - t0, time.process_time() - c0
                         best = r.best
                         rec["mergers"][name] = {
-                            "time": dt, "score": best.score if best else None,
+                            "time": dt, "cpu": dc, "score": best.score if best else None,
+                            **_rule_verdict(a, b, r),
                             "by": best.merger if best else None, "reason": r.reason,
                             "stats": dict(r.stats),
                             "best": best.transform.as_dict() if best else None,
@@ -132,23 +148,53 @@ def _pairs(cfg: BenchConfig) -> list[dict[str, Any]]:
 
 def _accuracy_table(recs: list[dict[str, Any]], cfg: BenchConfig, threshold: float) -> str:
     big = [r for r in recs if r["overlap"] >= cfg.min_overlap]
+    rule = all("rule_accepted" in m for r in recs for m in r["mergers"].values())
+    head = "| merger | success (transform) | success (on map) | false accepts | " \
+        "gross false accepts | "
+    head += "success after the rule | false accepts after the rule | " if rule else ""
+    head += "mean time/pair | max | mean CPU/pair |"
     lines = [f"pairs: {len(recs)} ({len(big)} with overlap >= {cfg.min_overlap:.0%}) from "
              f"{len({r['map'] for r in recs})} maps x {cfg.seeds} seeds x {cfg.robots} robots",
-             "", "| merger | success (transform) | success (on map) | false accepts | "
-             "gross false accepts | mean time/pair | max |", "|---|---|---|---|---|---|---|"]
+             "", head, "|---" * head.count(" |") + "|"]
     for name in cfg.mergers:
+        ms = [r["mergers"][name] for r in recs]
         ok = sum(r["mergers"][name]["ok"] for r in big)
         okm = sum(r["mergers"][name]["ok_map"] for r in big)
-        fa = sum(1 for r in recs if (m := r["mergers"][name])["score"] is not None
-                 and m["score"] >= threshold and not m["ok_map"])
-        gross = sum(1 for r in recs if _gross(r["mergers"][name], threshold))
-        times = [r["mergers"][name]["time"] for r in recs]
-        lines.append(f"| {name} | {ok}/{len(big)} = {_pct(ok, len(big))} | "
-                     f"{okm}/{len(big)} = {_pct(okm, len(big))} | {fa}/{len(recs)} = "
-                     f"{_pct(fa, len(recs))} | {gross}/{len(recs)} = {_pct(gross, len(recs))} | "
-                     f"{1000 * statistics.mean(times):.0f} ms | "
-                     f"{1000 * max(times):.0f} ms |")
+        fa = sum(1 for m in ms if m["score"] is not None and m["score"] >= threshold
+                 and not m["ok_map"])
+        gross = sum(1 for m in ms if _gross(m, threshold))
+        row = f"| {name} | {_frac(ok, len(big))} | {_frac(okm, len(big))} | " \
+            f"{_frac(fa, len(recs))} | {_frac(gross, len(recs))} | "
+        if rule:
+            ok_r = sum(r["mergers"][name]["ok_map"] and r["mergers"][name]["rule_accepted"]
+                       for r in big)
+            fa_r = sum(1 for m in ms if m["rule_accepted"] and not m["ok_map"])
+            row += f"{_frac(ok_r, len(big))} | {_frac(fa_r, len(recs))} | "
+        times = [m["time"] for m in ms]
+        cpu = statistics.mean(m.get("cpu", m["time"]) for m in ms)
+        lines.append(row + f"{1000 * statistics.mean(times):.0f} ms | "
+                     f"{1000 * max(times):.0f} ms | {1000 * cpu:.0f} ms |")
+    lines += _ratio_lines(recs, cfg.mergers)
     return "\n".join(lines)
+
+
+def _ratio_lines(recs: list[dict[str, Any]], names: tuple[str, ...]) -> list[str]:
+    """auto's mean time over the fastest single merger's, wall-clock and CPU."""
+    singles = [n for n in names if n != "auto"]
+    if "auto" not in names or not singles:
+        return []
+    out = [""]
+    for key in ("time", "cpu"):
+        means = {n: statistics.mean(r["mergers"][n].get(key, r["mergers"][n]["time"])
+                                    for r in recs) for n in names}
+        fastest = min(singles, key=lambda n: means[n])
+        out.append(f"auto / fastest single merger ({fastest}), mean {'wall-clock' if key == 'time' else 'CPU'} "
+                   f"time per pair: {means['auto'] / means[fastest]:.2f}x")
+    return out
+
+
+def _frac(k: int, n: int) -> str:
+    return f"{k}/{n} = {_pct(k, n)}"
 
 
 def _gross(m: dict[str, Any], threshold: float) -> bool:
@@ -308,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tools/bench mergers", description=__doc__.split("\n")[0])
     p.add_argument("--maps", type=Path, default=DEFAULT_MAPS, help="folder of MAP/MAP.yaml")
     p.add_argument("--seeds", type=int, default=3, help="fleets per map (0: timing only)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="seed of the first fleet (dev seeds 0, 1, 2; e.g. 100 for held-out fleets)")
     p.add_argument("--robots", type=int, default=4)
     p.add_argument("--duration", type=float, default=300.0, help="simulated seconds per fleet")
     p.add_argument("--mergers", default=None,
@@ -324,9 +372,11 @@ def main(argv: list[str] | None = None) -> int:
         recs = json.loads(args.analyse.read_text())
         args.mergers = ",".join(recs[0]["mergers"])
         args.seeds = len({r["seed"] for r in recs})
+        args.first_seed = min(r["seed"] for r in recs)
     names = args.mergers.split(",") if args.mergers else \
         [n for n in available_mergers() if n != "auto"] + ["auto"]
     cfg = BenchConfig(args.maps, args.seeds, args.robots, args.duration, tuple(names),
                       tuple(int(s) for s in args.sizes.split(",") if s), args.reps,
-                      args.min_overlap, args.records, args.time_map, args.analyse)
+                      args.min_overlap, args.records, args.time_map, args.analyse,
+                      args.first_seed)
     return run(cfg)
