@@ -70,10 +70,8 @@ class MergerNode:
         #: robot -> latest valid map payload; replaced (copy on write), never mutated,
         #: because the queryable thread reads it
         self.raw_maps: dict[str, bytes] = {}
-        self.malformed = 0
+        self.malformed, self.iterations, self.iteration_errors = 0, 0, 0
         self.overflow = 0  # samples the mailbox dropped under a flood
-        self.iterations = 0
-        self.iteration_errors = 0
         self.iter_seconds = 0.0
         self.max_seen = 0
         self.latest: bytes | None = None  # read by the queryable thread
@@ -87,8 +85,7 @@ class MergerNode:
         #: called inside an iteration to hand the mailbox's contents to the node
         #: (``on_map`` then defers new versions to the next iteration); set by the run loop
         self.poll: Callable[[], None] | None = None
-        self.partial_trees = 0
-        self.stopped_early = 0  # iterations the engine ended early for a new map
+        self.partial_trees, self.stopped_early = 0, 0  # stopped_early: should_stop said yes
         self._live: list[Any] = []  # events of the running iteration so far
         self._iterating = False
         self._deferred: dict[str, float] = {}  # robot -> when its new version arrived

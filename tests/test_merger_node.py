@@ -36,21 +36,15 @@ class _Inbox:
                 (self.node.on_tree if key.endswith("/tree") else self.node.on_map)(key, payload)
 
 
-class _StoppableEngine(Engine):
-    """An engine with the hook the node asks for: ``should_stop`` after each merge attempt.
+class _OldEngine(Engine):
+    """An engine whose ``iterate`` predates the ``should_stop`` hook."""
 
-    The attempts here are stand-ins counted after a real iteration (the real
-    engine has no such hook yet); what is tested is the node's side of it.
-    """
+    def iterate(self, t_max=None, *, progress=None):
+        return super().iterate(t_max, progress=progress)
 
-    def iterate(self, t_max=None, *, progress=None, should_stop=None):
-        events = super().iterate(t_max, progress=progress)
-        self.attempts = 0
-        while self.attempts < 20:
-            self.attempts += 1
-            if should_stop is not None and should_stop():
-                break
-        return events
+
+def _proposals(events) -> int:
+    return sum(e.kind == "propose" for e in events)
 
 
 def _node(maps, engine: Engine | None = None, **kw) -> MergerNode:
@@ -76,27 +70,32 @@ def test_a_map_arriving_during_an_iteration_is_served_at_once_and_merged_next(ma
 
 
 def test_without_the_hook_the_engine_gets_no_should_stop(maps):
-    m = _node(maps)
-    m.poll = _Inbox(m)
+    m = _node(maps, _OldEngine(EngineParams()))
+    inbox = m.poll = _Inbox(m)
     assert set(m._hooks()) == {"progress"}
+    inbox.batches = [(1, [("remmerg/f/map/r2", _map(maps[2], "r2", 1))])]
+    m.step(0.0)  # the map waits for the end of the iteration, then is fed
+    assert m.stopped_early == 0 and m.engine.map_versions().get("r2") == 1
     m.poll = None
     assert m._hooks() == {}  # no publisher, no poll: a bare iteration as before
 
 
 def test_with_the_hook_a_pending_map_ends_the_iteration_after_map_wait(maps):
-    m = _node(maps, _StoppableEngine(EngineParams()), map_wait=0.0)
+    m = _node(maps, map_wait=3600.0)
     inbox = m.poll = _Inbox(m)
     assert set(m._hooks()) == {"progress", "should_stop"}
-    m.step(0.0)
-    assert m.engine.attempts == 20 and m.stopped_early == 0  # nothing pending: no early end
-    inbox.calls, inbox.batches = 0, [(3, [("remmerg/f/map/r2", _map(maps[2], "r2", 1))])]
-    m.step(1.0)
-    assert m.stopped_early == 1 and m.engine.attempts < 20  # it stopped soon after the map came
+    inbox.batches = [(1, [("remmerg/f/map/r2", _map(maps[2], "r2", 1))])]
+    m.step(0.0)  # the map may wait an hour: the iteration makes its attempts
+    assert m.stopped_early == 0 and _proposals(m.engine.log) >= 1
     assert m.engine.map_versions().get("r2") == 1
-    m.map_wait = 3600.0  # a new map may wait an hour: the iteration runs to its end
-    inbox.calls, inbox.batches = 0, [(2, [("remmerg/f/map/r2", _map(maps[2], "r2", 2))])]
-    m.step(2.0)
-    assert m.stopped_early == 1 and m.engine.attempts == 20 and m.engine.map_versions()["r2"] == 2
+    m.map_wait = 0.0
+    before = len(m.engine.log)
+    inbox.calls, inbox.batches = 0, [(1, [("remmerg/f/map/r2", _map(maps[2], "r2", 2))])]
+    m.step(1.0)  # right after re-evaluation a new version is pending: no attempt this time
+    assert m.stopped_early == 1 and _proposals(list(m.engine.log)[before:]) == 0
+    assert m.engine.map_versions()["r2"] == 2 and m.fresh_maps
+    m.step(2.0)  # the next iteration starts with it and makes the attempts
+    assert _proposals(list(m.engine.log)[before:]) >= 1 and m.stopped_early == 1
 
 
 def _tree(merger_id: str, version: int) -> bytes:
@@ -107,11 +106,11 @@ def _tree(merger_id: str, version: int) -> bytes:
 
 def test_stepping_down_during_an_iteration_publishes_and_persists_nothing(maps, tmp_path):
     state = tmp_path / "m.state"
-    m = _node(maps, _StoppableEngine(EngineParams()), state=state)
+    m = _node(maps, state=state)
     inbox = m.poll = _Inbox(m)
-    inbox.batches = [(2, [("remmerg/f/tree", _tree("m0", 7))])]  # a smaller id is active
+    inbox.batches = [(1, [("remmerg/f/tree", _tree("m0", 7))])]  # a smaller id is active
     before = load_merger_state(state)
-    assert m.step(0.0) is None and not m.active and m.engine.attempts < 20
+    assert m.step(0.0) is None and not m.active and _proposals(m.engine.log) == 0
     assert load_merger_state(state) == before and m.max_seen == 7
 
 

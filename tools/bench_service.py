@@ -130,17 +130,21 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
             stopped = _iterations(work, "stopped_early")
     finally:
         launcher.stop_all()
+    return {"robots": n, **_figures(probe), "iterations": iters,
+            "cpu_per_iter": cpu / iters if iters else float("nan"),
+            "merger_cpu_share": cpu / duration, "errors": errors, "stopped_early": stopped}
+
+
+def _figures(probe: Probe) -> dict[str, Any]:
+    """What the subscriber measured."""
     last = probe.last_tree
-    return {"robots": n, "updates": len(probe.sizes), "reflected": len(probe.to_tree),
+    return {"updates": len(probe.sizes), "reflected": len(probe.to_tree),
             "bytes_p50": _pct([float(s) for s in probe.sizes], 0.5),
             "raw_p50": _pct([float(s) for s in probe.raw], 0.5),
             "tree_p50": _pct(probe.to_tree, 0.5), "tree_p95": _pct(probe.to_tree, 0.95),
             "tree_max": max(probe.to_tree, default=float("nan")),
             "map_p50": _pct(probe.to_map, 0.5), "map_p95": _pct(probe.to_map, 0.95),
-            "iterations": iters, "cpu_per_iter": cpu / iters if iters else float("nan"),
-            "merger_cpu_share": cpu / duration, "trees": probe.trees, "errors": errors,
-            "stopped_early": stopped,
-            "load": float(Path("/proc/loadavg").read_text().split()[0]),
+            "trees": probe.trees, "load": float(Path("/proc/loadavg").read_text().split()[0]),
             "largest": None if last is None else last.largest}
 
 
@@ -219,7 +223,16 @@ def main(argv: list[str] | None = None) -> int:
         paths = a.codec or sorted(Path(default_world()).parents[1].glob("*/*.yaml"))
         print(_codec_table(codec_rows(paths)))
         return 0
-    rows = []
+    rows = _runs(a)
+    print(_table(rows))
+    if a.json:
+        print(json.dumps(rows))
+    return 0
+
+
+def _runs(a: argparse.Namespace) -> list[dict[str, Any]]:
+    """One run per fleet size, partial-trees mode and map wait."""
+    rows: list[dict[str, Any]] = []
     modes = ("off", "on") if a.compare else (os.environ.get("REMMERG_PARTIAL_TREES", "on"),)
     waits = a.map_wait.split(",") if a.map_wait else [os.environ.get("REMMERG_MAP_WAIT", "0.25")]
     for n in (int(x) for x in a.robots.split(",")):
@@ -232,10 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                                     t_max=a.t_max, world=a.world), "partial": mode,
                          "map_wait": wait})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)  # kept should a later size fail
-    print(_table(rows))
-    if a.json:
-        print(json.dumps(rows))
-    return 0
+    return rows
 
 
 if __name__ == "__main__":
