@@ -129,19 +129,21 @@ class HoughParams:
 class _Search:
     """The candidate search of one pair (see the module docstring for the steps)."""
 
-    def __init__(self, a: OccupancyGrid, b: OccupancyGrid, params: HoughParams) -> None:
+    def __init__(self, a: OccupancyGrid, b: OccupancyGrid, params: HoughParams,
+                 states: tuple[NDArray[np.int8], NDArray[np.int8]] | None = None) -> None:
         self.params = params
         self.res = min(a.resolution, b.resolution)
         k_a, k_b = a.resolution / self.res, b.resolution / self.res
         longest = max(max(a.shape) * k_a, max(b.shape) * k_b)
         self.pool = max(1, math.ceil(longest / params.search_cells))
-        self.va = map_view(a, self.res, self.pool)
-        self.vb = map_view(b, self.res, self.pool)
+        sa, sb = states if states is not None else (None, None)
+        self.va = map_view(a, self.res, self.pool, sa)
+        self.vb = map_view(b, self.res, self.pool, sb)
         self.sres = self.res * self.pool
         n = params.sample_points
-        self.b_fine = subsample(self.vb.occ_pts, n)
-        self.a_fine = subsample(self.va.occ_pts, n)
-        self.centroid_b = self.vb.occ_pts.mean(axis=0) if len(self.vb.occ_pts) else np.zeros(2)
+        self.b_fine = self.vb.occ_sample(n)
+        self.a_fine = self.va.occ_sample(n)
+        self.centroid_b = self.vb.occ_centroid
 
     # -- 1-4: spectra, rotations, translations --------------------------------
     def spectra(self) -> tuple[FloatArray, FloatArray]:
@@ -304,13 +306,14 @@ class HoughMerger(LocalMerger):
             laps["t_" + name] = time.perf_counter() - start - sum(laps.values())
 
         p = self.params
-        for label, g in (("a", a), ("b", b)):
-            n_occ = int(np.count_nonzero(g.states() == OCCUPIED))
+        states = (a.states(), b.states())
+        for label, s in zip("ab", states, strict=True):
+            n_occ = int(np.count_nonzero(s == OCCUPIED))
             if n_occ < max(1, p.min_occupied):
                 why = "no occupied cells" if n_occ == 0 else \
                     f"too few occupied cells ({n_occ} < {p.min_occupied})"
                 return MergeResult((), f"map {label} has {why}", self.name)
-        search = _Search(a, b, p)
+        search = _Search(a, b, p, states)
         lap("prepare")
         hs_a, hs_b = search.spectra()
         stats = {"line_structure_a": line_structure(hs_a), "line_structure_b": line_structure(hs_b),

@@ -27,8 +27,11 @@ def pool_any(mask: NDArray[np.bool_], f: int) -> NDArray[np.bool_]:
     if f == 1:
         return mask
     r, c = mask.shape
-    m = np.pad(mask, ((0, -r % f), (0, -c % f))).astype(np.float32)
-    # The mean of a block (INTER_AREA on exact blocks) is > 0 iff any cell is set.
+    # The mean of a block (INTER_AREA on exact blocks) is > 0 iff any cell is set; in
+    # uint8 with set cells at 255 a single one still rounds to >= 1 while f*f <= 510.
+    u8 = f * f <= 510
+    m = cv2.copyMakeBorder(mask.view(np.uint8) * np.uint8(255) if u8 else mask.astype(np.float32),
+                           0, -r % f, 0, -c % f, cv2.BORDER_CONSTANT, value=0)
     small = cv2.resize(m, (m.shape[1] // f, m.shape[0] // f), interpolation=cv2.INTER_AREA)
     return np.asarray(small > 0)
 
@@ -53,6 +56,15 @@ class CellTable:
         self.rows, self.cols = values.shape
         inv = lat.origin.inverse().matrix()
         self.w2p = inv[:2] / lat.resolution
+
+    @classmethod
+    def from_padded(cls, padded: NDArray[np.float32], lat: Lattice) -> CellTable:
+        """The table of ``lat`` from its values with the zero border already around them."""
+        t = cls.__new__(cls)
+        t.flat = np.ascontiguousarray(padded, np.float32).ravel()
+        t.rows, t.cols = padded.shape[0] - 2, padded.shape[1] - 2
+        t.w2p = lat.origin.inverse().matrix()[:2] / lat.resolution
+        return t
 
     def sums(self, pts: FloatArray, poses: FloatArray, chunk: int = 128) -> FloatArray:
         """For each pose (x, y, yaw), the sum of the table at the posed points (M, 2)."""
@@ -94,26 +106,46 @@ class CellTable:
 
 @dataclass
 class MapView:
-    """One map on the working resolution: full-resolution and pooled masks and points."""
+    """One map on the working resolution: full-resolution and pooled masks and points.
+
+    Full-resolution occupied cells are kept as indices (a large map has many):
+    :meth:`occ_sample` and :attr:`occ_centroid` give the points the search needs.
+    """
 
     lat: Lattice
     plat: Lattice
     occ: NDArray[np.bool_]
     pocc: NDArray[np.bool_]
     pfree: NDArray[np.bool_]
-    occ_pts: FloatArray = field(init=False)
+    occ_count: int = field(init=False)
+    occ_centroid: FloatArray = field(init=False)
     pocc_pts: FloatArray = field(init=False)
     pfree_pts: FloatArray = field(init=False)
 
     def __post_init__(self) -> None:
-        self.occ_pts = self.lat.cell_to_world(*np.nonzero(self.occ)).reshape(-1, 2)
+        self._occ_flat = np.flatnonzero(self.occ)
+        self.occ_count = len(self._occ_flat)
+        rows, cols = np.divmod(self._occ_flat, self.occ.shape[1])
+        # cell_to_world is affine: the centroid of the points is the point of the mean cell.
+        self.occ_centroid = (self.lat.cell_to_world(rows.mean(), cols.mean()) if self.occ_count
+                             else np.zeros(2))
         self.pocc_pts = self.plat.cell_to_world(*np.nonzero(self.pocc)).reshape(-1, 2)
         self.pfree_pts = self.plat.cell_to_world(*np.nonzero(self.pfree)).reshape(-1, 2)
 
+    def occ_sample(self, n: int) -> FloatArray:
+        """At most ``n`` occupied full-resolution cells as points, evenly strided (as :func:`subsample`)."""
+        flat = self._occ_flat
+        if len(flat) > n:
+            flat = flat[np.linspace(0, len(flat) - 1, n).astype(np.int64)]
+        rows, cols = np.divmod(flat, self.occ.shape[1])
+        return self.lat.cell_to_world(rows, cols).reshape(-1, 2)
 
-def on_resolution(grid: OccupancyGrid, res: float) -> tuple[NDArray[np.int8], Lattice]:
-    """The grid's states resampled (nearest cell) to the finer resolution ``res``."""
-    states = grid.states()
+
+def on_resolution(grid: OccupancyGrid, res: float, states: NDArray[np.int8] | None = None
+                  ) -> tuple[NDArray[np.int8], Lattice]:
+    """The grid's states (or ``states``, its states given) resampled (nearest cell) to the finer ``res``."""
+    if states is None:
+        states = grid.states()
     if grid.resolution <= res * (1 + 1e-9):
         return states, grid.lattice
     k = grid.resolution / res
@@ -121,8 +153,9 @@ def on_resolution(grid: OccupancyGrid, res: float) -> tuple[NDArray[np.int8], La
     return warp_array(states, grid.lattice, lat, Rigid2D.identity(), fill=UNKNOWN), lat
 
 
-def map_view(grid: OccupancyGrid, res: float, f: int) -> MapView:
-    states, lat = on_resolution(grid, res)
+def map_view(grid: OccupancyGrid, res: float, f: int, states: NDArray[np.int8] | None = None) -> MapView:
+    """The :class:`MapView` of ``grid`` on resolution ``res``, pooled by ``f`` (``states``: its states, if known)."""
+    states, lat = on_resolution(grid, res, states)
     occ = states == OCCUPIED
     pocc = pool_any(occ, f)
     pfree = pool_any(states == FREE, f) & ~pocc
@@ -209,10 +242,40 @@ class WallField:
         return (self.lo - lo_b) + np.stack([c, r], axis=1) * self.cell
 
 
+def _rings() -> tuple[NDArray[np.uint8], ...]:
+    """Nested kernels of the offsets within chamfer distance 1, 1.4, 2 and 2.1969 (OpenCV's
+    5x5 L2 mask: steps 1, 1.4 and 2.1969); the 5x5 corners (2.8) and beyond are > 2.5."""
+    i, j = np.abs(np.mgrid[-2:3, -2:3])
+    cross = (i + j <= 1)[1:4, 1:4]
+    box = np.ones((3, 3), bool)
+    diamond = i + j <= 2
+    no_corners = i + j <= 3
+    return tuple(k.astype(np.uint8) for k in (cross, box, diamond, no_corners))
+
+
+_RINGS = _rings()
+_RING_DIST = (2.1969, 2.0, 1.4, 1.0, 0.0)
+
+
 def chamfer_table(v: MapView, falloff: float = 2.5) -> CellTable:
-    """1 on a wall cell, falling linearly to 0 at ``falloff`` cells from the nearest."""
-    d = cv2.distanceTransform((~v.occ).view(np.uint8), cv2.DIST_L2, 5)
-    return CellTable(np.maximum(0.0, 1.0 - d / falloff), v.lat)
+    """1 on a wall cell, falling linearly to 0 at ``falloff`` cells from the nearest
+    (OpenCV's 5x5 L2 distance transform)."""
+    if falloff > 2.5:
+        d = cv2.distanceTransform((~v.occ).view(np.uint8), cv2.DIST_L2, 5)
+        return CellTable(np.maximum(0.0, 1.0 - d / falloff), v.lat)
+    # Within 2.5 cells that distance takes 5 values: count the nested dilations that
+    # reach a cell and look its weight up, instead of a full distance transform.
+    walls = cv2.copyMakeBorder(v.occ.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    code = walls.copy()
+    for kernel in _RINGS:
+        code += cv2.dilate(walls, kernel)
+    dist = np.array([np.inf, *_RING_DIST], np.float32)
+    weight = np.zeros(256, np.float32)
+    weight[:len(dist)] = np.maximum(np.float32(0), np.float32(1) - dist / np.float32(falloff))
+    table = cv2.LUT(code, weight.reshape(1, -1))
+    table[0, :] = table[-1, :] = 0
+    table[:, 0] = table[:, -1] = 0
+    return CellTable.from_padded(table, v.lat)
 
 
 def invert_poses(poses: FloatArray) -> FloatArray:

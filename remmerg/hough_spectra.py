@@ -14,6 +14,9 @@ __all__ = ["hough_spectrum", "line_structure", "rotation_candidates", "projectio
 
 FloatArray = NDArray[np.float64]
 
+#: The absent third matrix of ``cv2.gemm`` (its weight is 0).
+_NO_MAT = np.empty((0, 0), np.float32)
+
 
 def hough_spectrum(points: FloatArray, resolution: float, theta_bins: int = 360, *,
                    highpass: int = 0, max_points: int = 4000) -> FloatArray:
@@ -56,18 +59,19 @@ def hough_spectrum(points: FloatArray, resolution: float, theta_bins: int = 360,
     radius = int(np.ceil(np.abs(p).sum(axis=1).max())) + 1
     n_rho = 2 * radius + 1
     ht = np.zeros(n_rho * theta_bins, np.int64)
-    cos_sin = np.stack([np.cos(theta), np.sin(theta)]).astype(np.float32)
+    # Homogeneous points times (cos, sin, radius + 0.5): rho + radius + 0.5 is positive,
+    # so the int cast rounds to the nearest bin.
+    proj = np.stack([np.cos(theta), np.sin(theta), np.full(theta_bins, radius + 0.5)]).astype(np.float32)
     cols = np.arange(theta_bins, dtype=np.int32)
-    p32 = p.astype(np.float32)
+    hom = np.hstack([p, np.ones((len(p), 1))]).astype(np.float32)
     # Chunks of points bound the memory of the (N, theta) index array.
     chunk = max(1, 2_000_000 // theta_bins)
     for i in range(0, len(p), chunk):
-        # rho + radius + 0.5 is positive, so the int cast rounds to the nearest bin.
-        q = p32[i:i + chunk]
-        # Broadcast, not a matmul: BLAS would take every core for this thin product.
-        rho = (q[:, :1] * cos_sin[0] + (q[:, 1:] * cos_sin[1] + np.float32(radius + 0.5)))
-        rho = rho.astype(np.int32)
-        ht += np.bincount((rho * theta_bins + cols).ravel(), minlength=n_rho * theta_bins)
+        # OpenCV's product, not numpy's: BLAS would take every core for this thin one.
+        rho = np.asarray(cv2.gemm(hom[i:i + chunk], proj, 1.0, _NO_MAT, 0.0), np.float32).astype(np.int32)
+        rho *= theta_bins
+        rho += cols
+        ht += np.bincount(rho.ravel(), minlength=n_rho * theta_bins)
     h = ht.reshape(n_rho, theta_bins).astype(np.float32)
     if highpass >= 3:
         smooth = cv2.blur(h, (1, highpass), borderType=cv2.BORDER_CONSTANT)

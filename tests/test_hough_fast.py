@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from remmerg.grid import Lattice
-from remmerg.hough_grids import CellTable, MapView, WallField
+from remmerg.hough_grids import CellTable, MapView, WallField, chamfer_table
 from remmerg.transform import Rigid2D
 
 
@@ -94,3 +94,19 @@ def test_twin_offset_puts_the_half_turned_walls_back():
     assert twin is not None
     t = _best_offset(field, *twin)
     assert np.hypot(*(t - np.array([truth.x, truth.y]))) <= 1.5 * field.cell
+
+
+def test_chamfer_table_equals_the_distance_transform_formula():
+    rng = np.random.default_rng(11)
+    occ = np.zeros((120, 150), bool)
+    occ[rng.integers(0, 120, 60), rng.integers(0, 150, 60)] = True
+    occ[40, 10:140] = occ[5:100, 75] = True
+    occ[0, :] = occ[:, -1] = True  # walls on the edges too
+    lat = Lattice(occ.shape, 0.05)
+    view = MapView(lat, lat, occ, occ, ~occ)
+    d = cv2.distanceTransform((~occ).view(np.uint8), cv2.DIST_L2, 5)
+    for falloff in (2.5, 1.7, 3.5):
+        want = np.pad(np.maximum(0.0, 1.0 - d / falloff).astype(np.float32), 1).ravel()
+        got = chamfer_table(view, falloff)
+        assert (got.rows, got.cols) == occ.shape
+        assert np.array_equal(got.flat, want)
