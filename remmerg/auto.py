@@ -4,14 +4,16 @@ The thesis's first proposal for further research (6.4): no single local merger
 finds every common area (Hough needs straight lines, features need texture,
 correlation needs walls), so run several and keep what EvaLIM accepts.
 
-The mergers run cheapest first (by default every registered merger but
-``auto``, in :data:`DEFAULT_ORDER` where known). Each gets the pair's rejected
+The mergers run cheapest first (by default :data:`DEFAULT_ORDER`, features then
+hough, then any merger registered by a user). Each gets the pair's rejected
 transforms, so a merger's accepted candidate is one the engine has not refused
 before; as soon as one merger's best candidate reaches the threshold the rest
 are skipped, and so are they when a merger's own evidence is strong enough to
 trust its result below the threshold (:data:`DEFAULT_TRUST`: many feature
 inliers) or when two mergers' best candidates agree; otherwise every merger
-runs and their candidates are pooled. The base class then drops
+runs and their candidates are pooled. The pooled best is then sharpened by
+full-resolution wall-field correlation (:func:`sharpen_best`: EvaLIM is flat
+within d_max cells, walls on walls are not). The base class then drops
 rejected and duplicate candidates and keeps the best ``hset``. Each
 :class:`~remmerg.merger.Candidate` keeps the name of the merger that produced
 it in ``merger``; ``MergeResult.stats`` holds each merger's time and the index
@@ -48,7 +50,12 @@ __all__ = ["AutoMerger", "DEFAULT_ORDER", "sharpen_best"]
 
 #: Cheapest first (``tools/bench mergers``, docs/bench/mergers.md): with its
 #: correlation sharpening, features first also found more pairs than hough first.
-DEFAULT_ORDER = ("features", "hough", "correlation")
+DEFAULT_ORDER = ("features", "hough")
+
+#: Built-in mergers that a default ``auto`` does not run: after features and
+#: hough, correlation placed no further pair on the benchmark fleets and cost
+#: 30 ms CPU per pair (``AutoMerger(order=(...))`` still runs it).
+NOT_BY_DEFAULT = frozenset({"correlation"})
 
 #: Two mergers whose best candidates place b's known centre within this many cells
 #: and degrees of each other agree; agreement ends the search.
@@ -111,7 +118,8 @@ class AutoMerger(LocalMerger):
     ----------
     order
         Names of the mergers to run, in order; None: :data:`DEFAULT_ORDER`
-        (those registered), then any other registered merger by name.
+        (those registered), then any other registered merger by name except
+        :data:`NOT_BY_DEFAULT`.
     stop_at_threshold
         Skip the remaining mergers once one returns a candidate at or above
         ``options.threshold``, or a result it trusts (False: always run them all).
@@ -145,7 +153,7 @@ class AutoMerger(LocalMerger):
                                  f"{', '.join(known)}")
             return list(self.order)
         return [n for n in DEFAULT_ORDER if n in known] + \
-            sorted(n for n in known if n not in DEFAULT_ORDER)
+            sorted(n for n in known if n not in DEFAULT_ORDER and n not in NOT_BY_DEFAULT)
 
     @staticmethod
     def _agree(b: OccupancyGrid, c1: Candidate, c2: Candidate) -> bool:
@@ -182,6 +190,7 @@ class AutoMerger(LocalMerger):
         pool: list[Candidate] = []
         tops: list[Candidate] = []  # best candidate of each merger run so far
         reasons: list[str] = []
+        sharpened: set[str] = set()  # mergers that sharpened their own candidates
         stats: dict[str, float] = {}
         for i, name in enumerate(names):
             left = None if options.time_budget is None else \
@@ -197,6 +206,8 @@ class AutoMerger(LocalMerger):
                 reasons.append(f"{name}: {res.reason}")
                 continue
             pool.extend(c if c.merger else replace(c, merger=name) for c in res.candidates)
+            if res.stats.get("sharpened", 0.0) >= 1.0:
+                sharpened.add(name)
             if self.stop_at_threshold and res.best is not None and \
                     any(self._agree(b, res.best, c) for c in tops):
                 break
@@ -206,7 +217,8 @@ class AutoMerger(LocalMerger):
                 break
         if not pool:
             return MergeResult((), "; ".join(reasons), self.name, stats)
-        if self.sharpen_margin is not None:
+        if self.sharpen_margin is not None and \
+                max(pool, key=lambda c: c.score).merger not in sharpened:
             t0 = time.perf_counter()
             pool = sharpen_best(a, b, pool, options, self.sharpen_margin)
             stats["time_sharpen"] = time.perf_counter() - t0

@@ -356,7 +356,7 @@ class FeatureMerger(LocalMerger):
         #: Maps up to this size (cells) get the full-resolution correlation sharpening.
         self.sharpen_cells = 400
         #: A sharpened pose is kept unless its EvaLIM is lower by more than this.
-        self.sharpen_margin = 0.0
+        self.sharpen_margin = 0.03
         if detector not in ("orb", "sift"):
             raise ValueError(f"detector must be 'orb' or 'sift', got {detector!r}")
         self.detector, self.n_features = detector, n_features
@@ -416,6 +416,7 @@ class FeatureMerger(LocalMerger):
             cands.append(Candidate.scored(t, ev.evaluate(t), self.name))
         if max(*va.states.shape, *vb.states.shape) <= self.sharpen_cells:
             cands = self._sharpen(va, vb, cands, ev.evaluate)
+            stats["sharpened"] = 1.0  # auto need not sharpen this result again
         cands = polish(cands, ev.evaluate, res, options.threshold, margin=self.polish_margin)
         return MergeResult(tuple(cands), "", self.name, stats)
 

@@ -130,3 +130,18 @@ def test_auto_without_sharpening_returns_its_members_poses() -> None:
     alone = get_merger("features").propose(a, b)
     assert [c.as_dict() for c in plain.candidates] == [c.as_dict() for c in alone.candidates]
     assert "time_sharpen" not in plain.stats
+
+
+def test_default_auto_runs_features_then_hough_and_correlation_only_on_request() -> None:
+    names = AutoMerger().mergers()
+    assert names[:2] == ["features", "hough"] and "correlation" not in names
+    assert AutoMerger(("features", "hough", "correlation")).mergers()[-1] == "correlation"
+
+
+def test_features_result_that_sharpened_itself_is_not_sharpened_again() -> None:
+    a, b, _ = make_pair(room("curved"), 33.0, (0.5, 0.5))
+    alone = get_merger("features").propose(a, b)
+    assert alone.stats.get("sharpened") == 1.0  # a small map: features sharpens it
+    result = AutoMerger(("features",)).propose(a, b)
+    assert "time_sharpen" not in result.stats
+    assert [c.as_dict() for c in result.candidates] == [c.as_dict() for c in alone.candidates]
