@@ -163,13 +163,14 @@ class _Search:
         u = np.array([math.cos(phi), math.sin(phi)])
         v = np.array([-u[1], u[0]])
         pa = self.va.pocc_pts
+        pa_u, pa_v = pa @ u, pa @ v
         hp = max(1, round(p.highpass_m / self.sres)) | 1
         field = WallField(self.va, self.vb.pocc_pts, p.correlation_cells)
         out = []
         for yaw0 in rotations:
             for yaw, pb, corr, lo_b in self._best_turns(field, yaw0):
-                tu = projection_offsets(pa @ u, pb @ u, self.sres, peaks=p.translation_peaks, highpass=hp)
-                tv = projection_offsets(pa @ v, pb @ v, self.sres, peaks=p.translation_peaks, highpass=hp)
+                tu = projection_offsets(pa_u, pb @ u, self.sres, peaks=p.translation_peaks, highpass=hp)
+                tv = projection_offsets(pa_v, pb @ v, self.sres, peaks=p.translation_peaks, highpass=hp)
                 for du in tu:
                     for dv in tv:
                         t = du * u + dv * v
@@ -368,18 +369,22 @@ class HoughMerger(LocalMerger):
         best = cand
         steps = np.array([[search.res, 0, 0], [-search.res, 0, 0], [0, search.res, 0],
                           [0, -search.res, 0], [0, 0, math.radians(0.25)], [0, 0, -math.radians(0.25)]])
+        back = -1  # the step undoing the last move: it leads back to a pose scored lower
         for _ in range(self.params.evalim_polish_rounds):
             t = best.transform
             pose = np.array([[t.x, t.y, t.yaw]])
             moved = rotate_about(pose, steps[None], search.centroid_b)[0]
-            improved = False
-            for x, y, yaw in moved:
+            improved = -1
+            for i, (x, y, yaw) in enumerate(moved):
+                if i == back:
+                    continue
                 tr = Rigid2D(x, y, yaw)
                 r = ev.evaluate(tr)
                 if r.score > best.score:
-                    best, improved = Candidate.scored(tr, r, self.name), True
-            if not improved:
+                    best, improved = Candidate.scored(tr, r, self.name), i
+            if improved < 0:
                 break
+            back = improved ^ 1  # steps come in +/- pairs: 0/1, 2/3, 4/5
         return best
 
 

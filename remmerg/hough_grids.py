@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
-from .transform import Rigid2D, wrap_angle
+from .transform import Rigid2D
 
 FloatArray = NDArray[np.float64]
 
@@ -265,14 +265,15 @@ def chamfer_table(v: MapView, falloff: float = 2.5) -> CellTable:
         return CellTable(np.maximum(0.0, 1.0 - d / falloff), v.lat)
     # Within 2.5 cells that distance takes 5 values: count the nested dilations that
     # reach a cell and look its weight up, instead of a full distance transform.
-    walls = cv2.copyMakeBorder(v.occ.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    walls = np.asarray(cv2.copyMakeBorder(v.occ.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0),
+                       np.uint8)
     code = walls.copy()
     for kernel in _RINGS:
-        code += cv2.dilate(walls, kernel)
+        code += np.asarray(cv2.dilate(walls, kernel), np.uint8)
     dist = np.array([np.inf, *_RING_DIST], np.float32)
     weight = np.zeros(256, np.float32)
     weight[:len(dist)] = np.maximum(np.float32(0), np.float32(1) - dist / np.float32(falloff))
-    table = cv2.LUT(code, weight.reshape(1, -1))
+    table = np.asarray(cv2.LUT(code, weight.reshape(1, -1)), np.float32)
     table[0, :] = table[-1, :] = 0
     table[:, 0] = table[:, -1] = 0
     return CellTable.from_padded(table, v.lat)
@@ -326,15 +327,17 @@ def rotate_about(poses: FloatArray, moves: FloatArray, centroid_b: FloatArray) -
 
 
 def dedup_poses(poses: FloatArray, order: NDArray[np.int64], dist: float, angle: float,
-           limit: int) -> FloatArray:
+                limit: int) -> FloatArray:
     """Up to ``limit`` poses in ``order``, skipping any within dist/angle of a kept one."""
-    kept: list[NDArray[np.float64]] = []
+    kept = np.zeros((0, 3))
     for i in order:
         p = poses[i]
-        if any(np.hypot(*(p[:2] - q[:2])) <= dist and abs(wrap_angle(p[2] - q[2])) <= angle
-               for q in kept):
-            continue
-        kept.append(p)
+        if len(kept):
+            near = np.hypot(kept[:, 0] - p[0], kept[:, 1] - p[1]) <= dist
+            turn = np.abs((p[2] - kept[:, 2] + math.pi) % (2 * math.pi) - math.pi) <= angle
+            if (near & turn).any():
+                continue
+        kept = np.vstack([kept, p[None]])
         if len(kept) >= limit:
             break
-    return np.array(kept, np.float64).reshape(-1, 3)
+    return kept
