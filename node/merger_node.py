@@ -86,6 +86,7 @@ class MergerNode:
         #: (``on_map`` then defers new versions to the next iteration); set by the run loop
         self.poll: Callable[[], None] | None = None
         self.partial_trees, self.stopped_early = 0, 0  # stopped_early: should_stop said yes
+        self.attempts = 0  # merge attempts ("propose" events) of all iterations
         self._live: list[Any] = []  # events of the running iteration so far
         self._iterating = False
         self._deferred: dict[str, float] = {}  # robot -> when its new version arrived
@@ -272,6 +273,7 @@ class MergerNode:
             return None  # failed, or stepped down meanwhile: the other merger publishes
         for e in events:
             self.events.append(_event_dict(e))
+            self.attempts += e.kind == "propose"
             if e.kind in ("accept", "delete", "reject"):
                 log.info("%s", e.line())
         summary = self.engine.summary()
@@ -352,6 +354,7 @@ class MergerNode:
                 "malformed": self.malformed, "overflow": self.overflow,
                 "iteration_errors": self.iteration_errors, "alive": sorted(self.alive),
                 "partial_trees": self.partial_trees, "stopped_early": self.stopped_early,
+                "attempts": self.attempts,
                 "mergers": sorted(self.mergers), "map_versions": e.map_versions(),
                 "hypotheses": len(e.tree.hypotheses), "rejected": len(e.rejected),
                 "history_total": e.history.total(), "missing_maps": e.missing_maps()}

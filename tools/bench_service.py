@@ -12,7 +12,8 @@ viewer. For every robot map version it measures
 
 plus the bytes of each map message (and what raw float32 cells would weigh), and
 the merger's CPU time per iteration (from /proc: user + system time of the merger
-process over its iteration count), and how many iterations the merger ended early
+process over its iteration count), the merge attempts made in the window, and how
+many iterations the merger ended early
 for a new map (``--map-wait``; only with an engine that has the ``should_stop`` hook). The first ``--warmup`` seconds are skipped.
 All processes share this machine's two cores, so latencies include queueing
 behind the merger's work: they are what a fleet of this size sees here.
@@ -119,20 +120,23 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
             probe = Probe(session, FLEET, time.time() + warmup)
             merger_pid = launcher.procs[0][1].pid
             end = time.monotonic() + warmup + duration
-            cpu0, it0 = None, 0
+            cpu0, it0, att0 = None, 0, 0
             while time.monotonic() < end:
                 probe.pump(0.2)
                 if cpu0 is None and time.time() >= probe.warmup_until:
                     cpu0, it0 = _cpu_seconds(merger_pid), _iterations(work)
+                    att0 = _iterations(work, "attempts")
             cpu = _cpu_seconds(merger_pid) - (cpu0 or 0.0)
             iters = _iterations(work) - it0
             errors = _iterations(work, "iteration_errors")
             stopped = _iterations(work, "stopped_early")
+            attempts = _iterations(work, "attempts") - att0
     finally:
         launcher.stop_all()
     return {"robots": n, **_figures(probe), "iterations": iters,
             "cpu_per_iter": cpu / iters if iters else float("nan"),
-            "merger_cpu_share": cpu / duration, "errors": errors, "stopped_early": stopped}
+            "merger_cpu_share": cpu / duration, "errors": errors, "stopped_early": stopped,
+            "attempts": attempts}
 
 
 def _figures(probe: Probe) -> dict[str, Any]:
@@ -158,15 +162,16 @@ def _iterations(work: Path, field: str = "iterations") -> int:
 def _table(rows: list[dict[str, Any]]) -> str:
     head = ("| robots | partial trees | map wait (s) | map updates | reflected | bytes/update p50 (raw f32) "
             "| to tree p50 / p95 / max (s) | to global map p50 / p95 (s) | merger CPU / iteration (ms) "
-            "| merger CPU share | trees | largest | failed iterations | stopped early | load avg |")
-    lines = [head, "|" + "---|" * 15]
+            "| merger CPU share | merge attempts | trees | largest | failed iterations | stopped early "
+            "| load avg |")
+    lines = [head, "|" + "---|" * 16]
     for r in rows:
         lines.append(
             f"| {r['robots']} | {r.get('partial', 'on')} | {r.get('map_wait', '-')} | {r['updates']} | "
             f"{r['reflected']} | {r['bytes_p50']:.0f} ({r['raw_p50']:.0f}) | "
             f"{r['tree_p50']:.2f} / {r['tree_p95']:.2f} / {r['tree_max']:.2f} | "
             f"{r['map_p50']:.2f} / {r['map_p95']:.2f} | {1000 * r['cpu_per_iter']:.0f} | "
-            f"{100 * r['merger_cpu_share']:.0f} % | {r['trees']} | {r['largest']} | "
+            f"{100 * r['merger_cpu_share']:.0f} % | {r.get('attempts', '-')} | {r['trees']} | {r['largest']} | "
             f"{r['errors']} | {r['stopped_early']} | {r['load']:.1f} |")
     return "\n".join(lines)
 
