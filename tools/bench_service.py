@@ -120,16 +120,16 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
             probe = Probe(session, FLEET, time.time() + warmup)
             merger_pid = launcher.procs[0][1].pid
             end = time.monotonic() + warmup + duration
-            cpu0, it0, att0 = None, 0, 0
+            cpu0, it0, att0, stop0 = None, 0, 0, 0
             while time.monotonic() < end:
                 probe.pump(0.2)
                 if cpu0 is None and time.time() >= probe.warmup_until:
                     cpu0, it0 = _cpu_seconds(merger_pid), _iterations(work)
-                    att0 = _iterations(work, "attempts")
+                    att0, stop0 = _iterations(work, "attempts"), _iterations(work, "stopped_early")
             cpu = _cpu_seconds(merger_pid) - (cpu0 or 0.0)
             iters = _iterations(work) - it0
             errors = _iterations(work, "iteration_errors")
-            stopped = _iterations(work, "stopped_early")
+            stopped = _iterations(work, "stopped_early") - stop0
             attempts = _iterations(work, "attempts") - att0
     finally:
         launcher.stop_all()
