@@ -71,13 +71,21 @@ DEFAULT_TRUST: dict[str, tuple[str, float]] = {"features": ("inliers", 20.0)}
 #: The pooled best is sharpened by full-resolution wall-field correlation; the
 #: sharpened pose replaces it unless its EvaLIM is lower by more than this.
 DEFAULT_SHARPEN_MARGIN = 0.03
-#: Best candidates below this EvaLIM are not sharpened (no merge either way).
+#: Best candidates below this EvaLIM are not sharpened (no merge either way),
+#: nor those at or above the ceiling: under 0.5% of cells disagree, nothing is
+#: left to fix, and on large maps sharpening costs almost as much as features.
 SHARPEN_FLOOR = 0.85
+SHARPEN_CEILING = 0.995
+#: Sharpening correlates a window of at most this many cells around the
+#: overlap (as features and correlation go to full resolution up to 400 cells):
+#: on the dev fleets as accurate as the whole maps, and bounded on large ones.
+SHARPEN_WINDOW = 400
 
 
 def sharpen_best(a: OccupancyGrid, b: OccupancyGrid, pool: Sequence[Candidate],
                  options: MergeOptions, margin: float = DEFAULT_SHARPEN_MARGIN,
-                 floor: float = SHARPEN_FLOOR) -> list[Candidate]:
+                 floor: float = SHARPEN_FLOOR, ceiling: float = SHARPEN_CEILING
+                 ) -> list[Candidate]:
     """``pool`` with its best candidate moved to the best full-resolution wall-field
     correlation nearby (:func:`remmerg.correlation.sharpen`).
 
@@ -85,8 +93,8 @@ def sharpen_best(a: OccupancyGrid, b: OccupancyGrid, pool: Sequence[Candidate],
     few cells off the truth; the wall fields' correlation puts walls on walls to
     a fraction of a cell. The sharpened pose replaces the best unless its EvaLIM
     is lower by more than ``margin`` (EvaLIM still decides acceptance, on the
-    sharpened pose's own score). A best below ``floor`` is left alone: it is
-    refused either way.
+    sharpened pose's own score). A best below ``floor`` (refused either way) or
+    at or above ``ceiling`` (walls already agree) is left alone.
 
     Returns
     -------
@@ -98,13 +106,13 @@ def sharpen_best(a: OccupancyGrid, b: OccupancyGrid, pool: Sequence[Candidate],
         return out
     i = max(range(len(out)), key=lambda k: out[k].score)
     best = out[i]
-    if best.score < floor:
+    if not floor <= best.score < ceiling:
         return out
     res = min(a.resolution, b.resolution)
     va, vb = map_view(a, res), map_view(b, res)
     if va is None or vb is None:
         return out
-    t = sharpen(va, vb, [best.transform])[0]
+    t = sharpen(va, vb, [best.transform], window=SHARPEN_WINDOW)[0]
     r = options.evaluator(a, b).evaluate(t)
     if r.score >= best.score - margin:
         out[i] = Candidate.scored(t, r, best.merger)

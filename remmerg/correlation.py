@@ -307,21 +307,62 @@ def _yaw_shift(level: _Level, t: Rigid2D, about: NDArray[np.float64], step: floa
 
 
 def sharpen(va: MapView, vb: MapView, poses: list[Rigid2D], *, sigma: float = 1.5,
-            steps_deg: tuple[float, ...] = (0.5, 0.2)) -> list[Rigid2D]:
+            steps_deg: tuple[float, ...] = (0.5, 0.2), window: int | None = None) -> list[Rigid2D]:
     """Poses moved to the best full-resolution wall-field correlation nearby.
 
     For each yaw step: yaw -/0/+ the step (and the parabola's vertex), each with
     its best shift of up to 2 cells. Sharper than ICP on curved walls, where ICP
     can slide a cell along an arc; costs a few template matches of the overlap.
+    ``window`` (cells): correlate only a square of at most this side around the
+    centre of the overlap of each pose (None: all of it), so the cost stops
+    growing with the maps' area; a window of a few hundred cells still fixes
+    the pose to a fraction of a cell.
     """
-    level = _Level(va, vb, 1, sigma)
-    centre_b = vb.lattice.cell_to_world(vb.states.shape[0] / 2, vb.states.shape[1] / 2)
     out = []
     for t in poses:
+        wa, wb = (va, vb) if window is None else _overlap_window(va, vb, t, window)
+        level = _Level(wa, wb, 1, sigma)
+        centre_b = wb.lattice.cell_to_world(wb.states.shape[0] / 2, wb.states.shape[1] / 2)
         for d in steps_deg:
             _, t = _yaw_shift(level, t, t.apply(centre_b), math.radians(d), 2)
         out.append(t)
     return out
+
+
+def _crop(view: MapView, box: tuple[int, int, int, int]) -> MapView:
+    r0, c0, r1, c1 = box
+    return MapView(view.states[r0:r1, c0:c1], view.lattice.sub(r0, c0, r1 - r0, c1 - c0))
+
+
+def _box(view: MapView, world: NDArray[np.float64], margin: int,
+         limit: int | None = None) -> tuple[int, int, int, int] | None:
+    """Cells of ``view`` spanned by the world points plus ``margin``, clipped to the
+    view and, with ``limit``, to a square of that side about the span's centre."""
+    rc = view.lattice.world_to_cell(world)
+    lo, hi = rc.min(axis=0) - margin, rc.max(axis=0) + margin + 1
+    if limit is not None:
+        mid = (lo + hi) // 2
+        lo, hi = np.maximum(lo, mid - limit // 2), np.minimum(hi, mid + limit // 2)
+    h, w = view.states.shape
+    r0, c0 = max(0, int(lo[0])), max(0, int(lo[1]))
+    r1, c1 = min(h, int(hi[0])), min(w, int(hi[1]))
+    return (r0, c0, r1, c1) if r1 - r0 >= 8 and c1 - c0 >= 8 else None
+
+
+def _overlap_window(va: MapView, vb: MapView, t: Rigid2D, side: int) -> tuple[MapView, MapView]:
+    """Both views cropped to at most ``side`` cells around where b, placed by ``t``,
+    covers a (a 12-cell margin keeps every tried shift inside); the views
+    themselves when they are that small already or do not meet."""
+    if max(*va.states.shape, *vb.states.shape) <= side:
+        return va, vb
+    box_a = _box(va, t.apply(vb.lattice.corners_world()), 0, side)
+    if box_a is None:
+        return va, vb
+    wa = _crop(va, box_a)
+    box_b = _box(vb, t.inverse().apply(wa.lattice.corners_world()), 12)
+    if box_b is None:
+        return va, vb
+    return _crop(va, _box(va, wa.lattice.corners_world(), 12) or box_a), _crop(vb, box_b)
 
 
 def _suppress(poses: list[Rigid2D], keep: int, dist: float, angle: float) -> list[Rigid2D]:

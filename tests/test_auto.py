@@ -109,7 +109,7 @@ def test_sharpen_best_moves_the_best_onto_the_walls() -> None:
     a, b, truth = make_pair(room("curved"), 33.0, (0.5, 0.5))
     cand = _offset_candidate(a, b, truth)
     other = replace(cand, score=cand.score - 0.2, transform=Rigid2D(1.0, 1.0, 1.0))
-    out = sharpen_best(a, b, [other, cand], MergeOptions(), floor=0.0)
+    out = sharpen_best(a, b, [other, cand], MergeOptions(), floor=0.0, ceiling=1.01)
     assert out[0] == other  # only the best is touched
     assert out[1].merger == "features" and out[1].transform != cand.transform
     assert_close(out[1].transform, truth, b)
@@ -121,7 +121,8 @@ def test_sharpen_best_keeps_the_best_below_the_floor_or_when_evalim_drops() -> N
     cand = _offset_candidate(a, b, truth)
     assert sharpen_best(a, b, [cand], MergeOptions(), floor=cand.score + 0.01) == [cand]
     # A margin below zero asks EvaLIM to gain more than 1: the original stays.
-    assert sharpen_best(a, b, [cand], MergeOptions(), margin=-1.0, floor=0.0) == [cand]
+    assert sharpen_best(a, b, [cand], MergeOptions(), margin=-1.0, floor=0.0,
+                        ceiling=1.01) == [cand]
 
 
 def test_auto_without_sharpening_returns_its_members_poses() -> None:
@@ -145,3 +146,9 @@ def test_features_result_that_sharpened_itself_is_not_sharpened_again() -> None:
     result = AutoMerger(("features",)).propose(a, b)
     assert "time_sharpen" not in result.stats
     assert [c.as_dict() for c in result.candidates] == [c.as_dict() for c in alone.candidates]
+
+
+def test_sharpen_best_leaves_a_best_at_the_ceiling_alone() -> None:
+    a, b, truth = make_pair(room("curved"), 33.0, (0.5, 0.5))
+    cand = _offset_candidate(a, b, truth)
+    assert sharpen_best(a, b, [cand], MergeOptions(), floor=0.0, ceiling=cand.score) == [cand]

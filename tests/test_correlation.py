@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from test_features import RES, assert_close, make_pair, room
 
-from remmerg.correlation import CorrelationMerger, wall_field
+from remmerg.correlation import CorrelationMerger, sharpen, wall_field
+from remmerg.features import map_view
 from remmerg.grid import FREE, OccupancyGrid
 from remmerg.merger import MergeOptions, get_merger
+from remmerg.transform import Rigid2D
 
 
 @pytest.mark.parametrize("kind,yaw,shift", [
@@ -56,3 +60,14 @@ def test_wall_field_is_centred_on_known_cells_and_zero_on_unknown() -> None:
     assert abs(float(f[known].mean())) < 1e-5
     assert np.all(f[~known] == 0)
     assert f[10, 3] == f.max() and f[5, 3] < 0
+
+
+def test_sharpen_in_a_window_fixes_an_offset_pose_like_the_whole_maps() -> None:
+    a, b, truth = make_pair(room("clutter", seed=2), 25.0, (0.3, -0.2))
+    va, vb = map_view(a, RES), map_view(b, RES)
+    assert va is not None and vb is not None
+    start = Rigid2D(1.5 * RES, -RES, math.radians(0.6)) @ truth
+    whole = sharpen(va, vb, [start])[0]
+    windowed = sharpen(va, vb, [start], window=120)[0]  # smaller than both maps
+    assert_close(whole, truth, b)
+    assert_close(windowed, truth, b)
