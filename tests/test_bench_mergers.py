@@ -4,7 +4,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from remmerg.tools.bench_mergers import BenchConfig, _accuracy_table, _ratio_lines, _simulate
+from remmerg.tools.bench_mergers import (
+    BenchConfig,
+    _accuracy_table,
+    _miss_table,
+    _ratio_lines,
+    _simulate,
+)
 
 
 def _m(score: float | None, ok: bool, time: float, *, rule: bool | None = None,
@@ -24,13 +30,13 @@ def _cfg(names: tuple[str, ...]) -> BenchConfig:
 def _records(with_rule: bool) -> list[dict[str, Any]]:
     r = (lambda v: v) if with_rule else (lambda v: None)
     return [
-        {"map": "m", "seed": 0, "overlap": 0.8, "mergers": {
+        {"map": "m", "seed": 0, "overlap": 0.8, "truth_score": 0.99, "mergers": {
             "features": _m(0.97, True, 0.010, rule=r(True)),
             "auto": _m(0.97, True, 0.012, rule=r(True))}},
-        {"map": "m", "seed": 0, "overlap": 0.5, "mergers": {
+        {"map": "m", "seed": 0, "overlap": 0.5, "truth_score": 0.93, "mergers": {
             "features": _m(0.96, False, 0.010, rule=r(False), cells=9.0),  # wrong, refused by the rule
             "auto": _m(0.98, True, 0.030, rule=r(True))}},
-        {"map": "m", "seed": 0, "overlap": 0.0, "mergers": {
+        {"map": "m", "seed": 0, "overlap": 0.0, "truth_score": 0.0, "mergers": {
             "features": _m(0.70, False, 0.010, rule=r(False), cells=99.0),
             "auto": _m(0.955, False, 0.040, rule=r(True), cells=99.0)}},  # wrong and accepted
     ]
@@ -67,3 +73,12 @@ def test_replayed_policy_stops_at_the_first_accepted_merger() -> None:
     sims = _simulate(recs, ("features", "auto"), 0.95, stop=True)
     assert [s["time"] for s in sims] == [0.010, 0.010, 0.010 + 0.040]
     assert sims[2]["best"]["score"] == 0.955
+
+
+def test_miss_table_says_why_each_merger_missed() -> None:
+    table = _miss_table(_records(True), _cfg(("features", "auto")), 0.95)
+    # One pair with overlap that features misses: right yaw, 9 cells off, its truth
+    # scores 0.93 (drifted maps), and no other single merger is in the records.
+    assert "oracle (some single merger right on the map): 1/2 = 50.0%" in table
+    assert "| features | 1 | 0 | 0 | 1 | 1 | 0 | 0 |" in table
+    assert "| auto | 0 | 0 | 0 | 0 | 0 | 0 | 0 |" in table

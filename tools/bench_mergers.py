@@ -178,6 +178,31 @@ def _accuracy_table(recs: list[dict[str, Any]], cfg: BenchConfig, threshold: flo
     return "\n".join(lines)
 
 
+def _miss_table(recs: list[dict[str, Any]], cfg: BenchConfig, threshold: float) -> str:
+    """Why each merger misses pairs with overlap >= min_overlap: no candidate, wrong
+    yaw (> 3 degrees), or right yaw but b's cells > 2 cells RMS off; and how many
+    of its misses have a truth that itself scores below the threshold (drift)."""
+    big = [r for r in recs if r["overlap"] >= cfg.min_overlap]
+    singles = [n for n in cfg.mergers if n != "auto"]
+    oracle = sum(any(r["mergers"][n]["ok_map"] for n in singles) for r in big)
+    lines = [f"oracle (some single merger right on the map): {_frac(oracle, len(big))}", "",
+             "| merger | misses | no candidate | wrong yaw | right yaw, shifted | "
+             "truth < threshold | 2-5 cells off | a single merger was right |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name in cfg.mergers:
+        miss = [r for r in big if not r["mergers"][name]["ok_map"]]
+        none = sum(r["mergers"][name]["score"] is None for r in miss)
+        yaw = sum(1 for r in miss if r["mergers"][name]["deg"] is not None
+                  and r["mergers"][name]["deg"] > 3.0)
+        near = sum(1 for r in miss if r["mergers"][name]["map_cells"] is not None
+                   and r["mergers"][name]["map_cells"] <= 5.0 and r["mergers"][name]["deg"] <= 3.0)
+        drift = sum(r["truth_score"] < threshold for r in miss)
+        other = sum(any(r["mergers"][n]["ok_map"] for n in singles) for r in miss)
+        lines.append(f"| {name} | {len(miss)} | {none} | {yaw} | {len(miss) - none - yaw} | "
+                     f"{drift} | {near} | {other} |")
+    return "\n".join(lines)
+
+
 def _ratio_lines(recs: list[dict[str, Any]], names: tuple[str, ...]) -> list[str]:
     """auto's mean time over the fastest single merger's, wall-clock and CPU."""
     singles = [n for n in names if n != "auto"]
@@ -332,11 +357,15 @@ def run(cfg: BenchConfig) -> int:
         recs = json.loads(cfg.analyse.read_text())
         print(_accuracy_table(recs, cfg, threshold))
         print()
+        print(_miss_table(recs, cfg, threshold))
+        print()
         print(analyse(recs, cfg, threshold))
         return 0
     if cfg.seeds > 0:
         recs = _pairs(cfg)
         print(_accuracy_table(recs, cfg, threshold))
+        print()
+        print(_miss_table(recs, cfg, threshold))
         if cfg.records is not None:
             cfg.records.write_text(json.dumps(recs, default=str))
         if len(recs[0]["mergers"]) > 1:
