@@ -17,7 +17,9 @@ has the reasons and measurements behind each change to Carpin's method:
 4. For each rotation, translations from Carpin's X/Y spectra (occupied points
    projected onto the dominant direction of ``a`` and its normal, projections
    cross-correlated) and from a 2-D FFT correlation of b's walls with a's wall
-   field, which holds for partly overlapping maps.
+   field, which holds for partly overlapping maps. A rotation and its ``+ pi``
+   twin share each correlation's forward DFT (the twin's is a convolution), and
+   the turn search around each rotation climbs outwards from the spectrum's peak.
 5. Every (rotation, translation) pair is ranked by a coarse EvaLIM on sampled
    cells, the best are refined to sub-cell / sub-degree precision by a pattern
    search on a chamfer score, scored by EvaLIM (one
@@ -63,6 +65,8 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+#: One turn of the turn search: (correlation peak, yaw, correlation, raster origin).
+_Turn = tuple[float, float, NDArray[np.float32], FloatArray]
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,9 +89,16 @@ class HoughParams:
     #: (``turn_search_steps`` per side) by the peak of the 2-D wall correlation;
     #: 0 keeps the spectrum's peak. With bent walls a spectrum peak can miss by
     #: 1.5-2.5 degrees; on the dev fleets this found 92 instead of 87 of 100 pairs
-    #: and cut false accepts from 7 to 5 of 147, for 35 % more time.
+    #: and cut false accepts from 7 to 5 of 147, for 35 % more time. Each side is
+    #: climbed from 0 and left once the peak stops rising (on the fleets of
+    #: docs/bench/pair.md the same results as trying every step, ~18 % fewer DFTs).
     turn_search_deg: float = 2.0
     turn_search_steps: int = 2
+    #: Only turns whose correlation peak at the spectrum's rotation reaches this
+    #: fraction of the best turn's are searched (0: all). 0.5 and 0.6 gave the same
+    #: results as 0 on the fleets of docs/bench/pair.md (seeds 0-2 and 100-101) with
+    #: 40 % fewer DFTs; 0.7 one more false accept.
+    turn_search_ratio: float = 0.5
     #: A rotation peak must reach this fraction of the best peak's correlation.
     rotation_peak_ratio: float = 0.3
     #: Translation peaks kept per projection axis.
@@ -167,8 +178,12 @@ class _Search:
         hp = max(1, round(p.highpass_m / self.sres)) | 1
         field = WallField(self.va, self.vb.pocc_pts, p.correlation_cells)
         out = []
-        for yaw0 in rotations:
-            for yaw, pb, corr, lo_b in self._best_turns(field, yaw0):
+        centres = [self._turn_step(field, yaw0, (True, True)) for yaw0 in rotations]
+        top = max((c[0] for cs in centres for c in cs if c is not None), default=0.0)
+        for yaw0, centre in zip(rotations, centres, strict=True):
+            climb = tuple(c is not None and c[0] >= p.turn_search_ratio * top for c in centre)
+            for _, yaw, corr, lo_b in self._best_turns(field, yaw0, centre, climb):  # type: ignore[arg-type]
+                pb = Rigid2D(0.0, 0.0, yaw).apply(self.vb.pocc_pts)
                 tu = projection_offsets(pa_u, pb @ u, self.sres, peaks=p.translation_peaks, highpass=hp)
                 tv = projection_offsets(pa_v, pb @ v, self.sres, peaks=p.translation_peaks, highpass=hp)
                 for du in tu:
@@ -179,33 +194,33 @@ class _Search:
                     out.append((t[0], t[1], yaw))
         return np.array(out, np.float64).reshape(-1, 3)
 
-    def _best_turns(self, field: WallField, yaw: float
-                    ) -> list[tuple[float, FloatArray, NDArray[np.float32], FloatArray]]:
-        """For ``yaw`` and ``yaw + pi``: the rotation within ``turn_search_deg`` whose wall
-        correlation peaks highest, as (yaw, rotated points of b, correlation, raster origin).
+    def _turn_step(self, field: WallField, yaw: float, want: tuple[bool, bool]) -> list[_Turn | None]:
+        """(peak, yaw, correlation, raster origin) of ``yaw`` and ``yaw + pi`` where wanted."""
+        pb = Rigid2D(0.0, 0.0, yaw).apply(self.vb.pocc_pts)
+        return [None if got is None else (float(got[0].max()), yaw + k * math.pi, *got)
+                for k, got in enumerate(field.correlate_twins(pb, want))]
 
-        Each turn climbs the steps outwards from 0 on both sides and leaves a side
-        once its peak stops rising; the two turns share each step's DFT.
+    def _best_turns(self, field: WallField, yaw: float, centre: list[_Turn | None],
+                    climb: tuple[bool, bool]) -> list[_Turn]:
+        """For ``yaw`` and ``yaw + pi``: the rotation within ``turn_search_deg`` whose wall
+        correlation peaks highest, from their correlations at ``yaw`` (``centre``).
+
+        Each turn that may ``climb`` goes through the steps outwards from 0 on both
+        sides and leaves a side once its peak stops rising; the two turns share each
+        step's DFT.
         """
         n = self.params.turn_search_steps if self.params.turn_search_deg > 0 else 0
         delta = math.radians(self.params.turn_search_deg) / max(n, 1)
-
-        def step(i: int, want: tuple[bool, bool]) -> list[tuple[float, int, NDArray[np.float32], FloatArray] | None]:
-            """(peak, step, correlation, raster origin) of step ``i`` for the wanted turns."""
-            pb = Rigid2D(0.0, 0.0, yaw + i * delta).apply(self.vb.pocc_pts)
-            return [None if got is None else (float(got[0].max()) if n else 0.0, i, *got)
-                    for got in field.correlate_twins(pb, want)]
-
-        centre = step(0, (True, True))
         best = list(centre)
         for side in (1, -1):
-            last, i = list(centre), 0
+            last = [c if ok else None for c, ok in zip(centre, climb, strict=True)]
+            i = 0
             while i + side in range(-n, n + 1):
                 i += side
                 want = (last[0] is not None, last[1] is not None)
                 if not any(want):
                     break
-                for k, got in enumerate(step(i, want)):
+                for k, got in enumerate(self._turn_step(field, yaw + i * delta, want)):
                     if got is None:
                         continue
                     prev, top = last[k], best[k]
@@ -214,12 +229,7 @@ class _Search:
                     last[k] = got if got[0] > prev[0] else None
                     if got[0] > top[0]:
                         best[k] = got
-        out = []
-        for k, entry in enumerate(best):
-            assert entry is not None
-            yk = yaw + entry[1] * delta + k * math.pi
-            out.append((yk, Rigid2D(0.0, 0.0, yk).apply(self.vb.pocc_pts), entry[2], entry[3]))
-        return out
+        return [b for b in best if b is not None]
 
     # -- 5: ranking, refinement ------------------------------------------------
     def rank(self, poses: FloatArray, options: MergeOptions) -> FloatArray:
