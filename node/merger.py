@@ -16,10 +16,12 @@ re-evaluation of changed maps (new map versions are then reflected) and right
 after each accepted merge, reserving each such version in the state file first.
 Inside an iteration it also keeps reading its mailbox: a new map version is
 decoded, stored and served at once, and noted as pending; the engine takes it in
-at the next iteration, which then starts without pause. With an engine whose
-``iterate`` accepts ``should_stop`` (checked after each merge attempt) the
-running iteration ends early once a pending map has waited ``--map-wait``
-seconds; without that hook the map waits for the iteration's end.
+at the next iteration, which then starts without pause. The engine's
+``should_stop`` hook (asked after re-evaluation and after each merge attempt)
+ends the running iteration once a pending map has waited ``--map-wait`` seconds
+(0.25 by default: at 32 robots that keeps the merge attempts per second of an
+unbounded wait, with a quarter of its p95 latency); with an engine without the
+hook (checked by signature) the map waits for the iteration's end.
 
 One merger per fleet is designated, the others stand by (see
 :mod:`remmerg.node.designation` for the rules: liveliness tokens, a start-up

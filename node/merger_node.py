@@ -6,8 +6,8 @@ latest map of every robot, runs engine iterations, builds the versioned tree
 messages and keeps the state file. Tests drive it in-process.
 
 Inside an iteration the node keeps reading its mailbox (through :attr:`poll`,
-called from the engine's progress callback and, when the engine has it, from its
-``should_stop`` hook): a new map version is stored and served at once, and given
+called from the engine's progress callback and from its ``should_stop`` hook, when
+the engine has that): a new map version is stored and served at once, and given
 to the engine when the iteration ends, so the next iteration starts with it.
 """
 
