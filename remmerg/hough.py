@@ -118,6 +118,10 @@ class HoughParams:
     #: Width (metres) of the rho high-pass of the Hough transform (0: Carpin's plain
     #: spectrum); it keeps dense clutter from masking the walls.
     spectrum_highpass_m: float = 0.5
+    #: Occupied cells (at most) the Hough transform of each map is computed from (a
+    #: fixed random subset): 2000 instead of 4000 found the same pairs on the fleets of
+    #: docs/bench/pair.md (seeds 0-2 and 100-101) at half the cost.
+    spectrum_points: int = 2000
     #: Below this :func:`line_structure` a map has no clear straight lines (with the
     #: high-pass: building maps 1-50, clutter, blobs and round rooms 0.1-0.5).
     min_line_structure: float = 0.6
@@ -161,8 +165,9 @@ class _Search:
         nb = self.params.theta_bins
         hp_m = self.params.spectrum_highpass_m
         hp = 0 if hp_m <= 0 else max(5, round(hp_m / self.sres)) | 1
-        return (hough_spectrum(self.va.pocc_pts, self.sres, nb, highpass=hp),
-                hough_spectrum(self.vb.pocc_pts, self.sres, nb, highpass=hp))
+        n = self.params.spectrum_points
+        return (hough_spectrum(self.va.pocc_pts, self.sres, nb, highpass=hp, max_points=n),
+                hough_spectrum(self.vb.pocc_pts, self.sres, nb, highpass=hp, max_points=n))
 
     def raw_candidates(self, hs_a: FloatArray, rotations: list[float]) -> FloatArray:
         """(C, 3) poses (x, y, yaw) from the projection correlations of each rotation.

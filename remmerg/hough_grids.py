@@ -52,19 +52,29 @@ class CellTable:
 
     def __init__(self, values: NDArray, lat: Lattice) -> None:
         # A one-cell zero border: out-of-range points are clipped onto it.
-        self.flat = np.pad(values.astype(np.float32), 1).ravel()
+        self.flat: NDArray[np.float32] | NDArray[np.uint8] = np.pad(values.astype(np.float32), 1).ravel()
         self.rows, self.cols = values.shape
         inv = lat.origin.inverse().matrix()
         self.w2p = inv[:2] / lat.resolution
+        #: Values are ``lut[flat]`` when set (small codes, not floats, in a large table).
+        self.lut: NDArray[np.float32] | None = None
 
     @classmethod
-    def from_padded(cls, padded: NDArray[np.float32], lat: Lattice) -> CellTable:
-        """The table of ``lat`` from its values with the zero border already around them."""
+    def from_codes(cls, padded: NDArray[np.uint8], lut: NDArray[np.float32], lat: Lattice) -> CellTable:
+        """The table of ``lat`` whose values are ``lut[code]``, from codes with a border of
+        code 0 already around them (``lut[0]`` must be 0)."""
         t = cls.__new__(cls)
-        t.flat = np.ascontiguousarray(padded, np.float32).ravel()
+        t.flat = np.ascontiguousarray(padded).ravel()
+        t.lut = np.asarray(lut, np.float32)
         t.rows, t.cols = padded.shape[0] - 2, padded.shape[1] - 2
         t.w2p = lat.origin.inverse().matrix()[:2] / lat.resolution
         return t
+
+    def values(self) -> NDArray[np.float32]:
+        """The table with its zero border, flattened."""
+        if self.lut is None:
+            return np.asarray(self.flat, np.float32)
+        return np.take(self.lut, self.flat.view(np.uint8))
 
     def sums(self, pts: FloatArray, poses: FloatArray, chunk: int = 128) -> FloatArray:
         """For each pose (x, y, yaw), the sum of the table at the posed points (M, 2)."""
@@ -94,7 +104,8 @@ class CellTable:
             row = self._index(xy[1::2], self.rows + 1)
             row *= stride
             row += col
-            out[i:i + chunk] = np.take(self.flat, row).sum(axis=1)
+            got = np.take(self.flat, row)
+            out[i:i + chunk] = (got if self.lut is None else np.take(self.lut, got.view(np.uint8))).sum(axis=1)
         return out
 
     @staticmethod
@@ -270,13 +281,11 @@ def chamfer_table(v: MapView, falloff: float = 2.5) -> CellTable:
     code = walls.copy()
     for kernel in _RINGS:
         code += np.asarray(cv2.dilate(walls, kernel), np.uint8)
+    code[0, :] = code[-1, :] = 0
+    code[:, 0] = code[:, -1] = 0
     dist = np.array([np.inf, *_RING_DIST], np.float32)
-    weight = np.zeros(256, np.float32)
-    weight[:len(dist)] = np.maximum(np.float32(0), np.float32(1) - dist / np.float32(falloff))
-    table = np.asarray(cv2.LUT(code, weight.reshape(1, -1)), np.float32)
-    table[0, :] = table[-1, :] = 0
-    table[:, 0] = table[:, -1] = 0
-    return CellTable.from_padded(table, v.lat)
+    weight = np.maximum(np.float32(0), np.float32(1) - dist / np.float32(falloff))
+    return CellTable.from_codes(code, weight, v.lat)
 
 
 def invert_poses(poses: FloatArray) -> FloatArray:

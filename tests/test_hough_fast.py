@@ -109,4 +109,4 @@ def test_chamfer_table_equals_the_distance_transform_formula():
         want = np.pad(np.maximum(0.0, 1.0 - d / falloff).astype(np.float32), 1).ravel()
         got = chamfer_table(view, falloff)
         assert (got.rows, got.cols) == occ.shape
-        assert np.array_equal(got.flat, want)
+        assert np.array_equal(got.values(), want)
