@@ -69,6 +69,11 @@ class RobotNodeConfig:
     sensor: str = "range"
     spread: float | None = None
     serial: str | None = None
+    robot_config: Path | None = None
+    camera: str | None = None
+    glyphs: Path | None = None
+    camera_fps: float | None = None
+    ceiling_height: float | None = None
     rate: float = 1.0
     state_dir: Path | None = None
     status: Path | None = None
@@ -78,6 +83,8 @@ class RobotNodeConfig:
 
 def make_source(cfg: RobotNodeConfig) -> MapSource:
     """The map source named by ``cfg.source``."""
+    if cfg.source != "roomba" and (cfg.camera or cfg.glyphs):
+        raise NodeUsageError("--camera and --glyphs localize a Roomba: use them with --source roomba")
     if cfg.source == "replay":
         if not cfg.replay:
             raise NodeUsageError("--source replay needs --replay MAP.yaml or a stage directory")
@@ -88,8 +95,24 @@ def make_source(cfg: RobotNodeConfig) -> MapSource:
     if cfg.source == "roomba":
         if not cfg.serial:
             raise NodeUsageError("--source roomba needs --serial PORT (a device or pyserial URL)")
-        return RoombaSource(cfg.serial, seed=cfg.fleet_seed)
+        return _roomba_source(cfg)
     raise NodeUsageError(f"unknown source {cfg.source!r}")
+
+
+def _roomba_source(cfg: RobotNodeConfig) -> RoombaSource:
+    """A Roomba source, with glyph localization when ``--camera`` and ``--glyphs`` are given."""
+    from .robot_config import RobotConfig
+
+    if (cfg.camera is None) != (cfg.glyphs is None):
+        raise NodeUsageError("--camera and --glyphs go together (frames and the glyph map they show)")
+    robot_cfg = RobotConfig.from_file(cfg.robot_config) if cfg.robot_config else None
+    localizer = None
+    if cfg.camera is not None and cfg.glyphs is not None:
+        from .camera import make_localizer
+
+        localizer = make_localizer(cfg.camera, cfg.glyphs, robot_cfg, fps=cfg.camera_fps,
+                                   ceiling_height_m=cfg.ceiling_height)
+    return RoombaSource(cfg.serial or "", config=robot_cfg, seed=cfg.fleet_seed, localizer=localizer)
 
 
 class RobotNode:
@@ -163,7 +186,8 @@ class RobotNode:
                 "malformed": self.malformed, "duplicates": self.duplicates,
                 "queries": self.queries, "finished": self.source.finished,
                 "map_to_world": None if mw is None else {"x": mw.x, "y": mw.y, "yaw": mw.yaw},
-                "pose": None if pose is None else {"x": pose.x, "y": pose.y, "yaw": pose.yaw}}
+                "pose": None if pose is None else {"x": pose.x, "y": pose.y, "yaw": pose.yaw},
+                **({"source": extra} if (extra := self.source.status()) else {})}
 
 
 def _digest(grid: Any, pose: Any) -> bytes:
@@ -253,6 +277,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--spread", type=float, default=None,
                    help="simulated starts within this many metres of one point")
     p.add_argument("--serial", default=None, help="Roomba serial device or pyserial URL")
+    p.add_argument("--robot-config", type=Path, default=None, metavar="FILE",
+                   help="Roomba geometry and camera intrinsics, JSON/YAML (default: Roomba 560)")
+    p.add_argument("--camera", default=None, metavar="SPEC",
+                   help="upward camera for glyph localization (roomba): a device index, "
+                        "a video file or a directory of images; needs --glyphs")
+    p.add_argument("--glyphs", type=Path, default=None, metavar="FILE",
+                   help="glyph map YAML/JSON: marker id -> ceiling position, yaw, size")
+    p.add_argument("--camera-fps", type=float, default=None, metavar="FPS",
+                   help="replay rate of a --camera directory (default 10) or video (its own)")
+    p.add_argument("--ceiling-height", type=float, default=None, metavar="M",
+                   help="ceiling above the floor (m); overrides the robot config's")
     p.add_argument("--rate", type=float, default=1.0, help="max map publications per second")
     p.add_argument("--state-dir", type=Path, default=None,
                    help="directory keeping the map version across restarts")
@@ -271,6 +306,9 @@ def _check_numbers(a: argparse.Namespace) -> None:
     for flag, v in positive.items():
         if not (math.isfinite(v) and v > 0):
             raise NodeUsageError(f"{flag} must be a positive number, got {v}")
+    for flag, v in (("--camera-fps", a.camera_fps), ("--ceiling-height", a.ceiling_height)):
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise NodeUsageError(f"{flag} must be a positive number, got {v}")
     if a.spread is not None and not (math.isfinite(a.spread) and a.spread > 0):
         raise NodeUsageError(f"--spread must be a positive number of metres, got {a.spread}")
     if a.world and a.world.startswith("generated"):
@@ -286,7 +324,8 @@ def config_from_args(a: argparse.Namespace) -> RobotNodeConfig:
         zenoh=zenoh_options(a), robot=a.robot, source=a.source or ("replay" if a.replay else "sim"),
         replay=a.replay, interval=a.interval, world=a.world, index=a.index, count=a.count,
         fleet_seed=a.fleet_seed, speed=a.speed, sensor=a.sensor, spread=a.spread, serial=a.serial,
-        rate=a.rate, state_dir=a.state_dir, status=a.status, duration=a.duration,
+        robot_config=a.robot_config, camera=a.camera, glyphs=a.glyphs, camera_fps=a.camera_fps,
+        ceiling_height=a.ceiling_height, rate=a.rate, state_dir=a.state_dir, status=a.status, duration=a.duration,
         lossless=a.lossless)
 
 

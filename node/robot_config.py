@@ -23,6 +23,8 @@ from typing import Any
 import yaml
 
 from remmerg.errors import RemmergError
+from remmerg.glyphs import Camera
+from remmerg.transform import Rigid2D
 
 __all__ = ["RobotConfig", "RobotConfigError", "LIGHT_BUMPER_NAMES"]
 
@@ -66,6 +68,19 @@ class RobotConfig:
         Drive Direct limit (the OI accepts -500 .. 500 mm/s).
     camera_height_m
         Height of the upward camera's optical centre above the floor (m).
+    ceiling_height_m
+        Height of the ceiling (the glyphs) above the floor (m); glyph fits use
+        ``ceiling_height_m - camera_height_m``.
+    camera_resolution_px
+        (width, height) of the camera's frames, as calibrated.
+    camera_focal_px, camera_center_px
+        (fx, fy) and (cx, cy) of the camera matrix, in pixels (OpenCV).
+    camera_distortion
+        OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6[, ...]]]).
+    camera_mount
+        The camera's pose on the robot: x (m, forward), y (m, left), yaw (deg).
+    camera_tilt_deg
+        Calibrated tilt of the optical axis from vertical: roll, then pitch (deg).
     """
 
     wheel_base_m: float = 0.235
@@ -78,10 +93,20 @@ class RobotConfig:
     light_bumper_range_m: float = 0.05
     max_wheel_speed_mm_s: float = 500.0
     camera_height_m: float = 0.10
+    # The camera defaults are remmerg.glyphs.Camera's (a 640x480 webcam with a
+    # mildly wide lens); calibrate yours (cv2.calibrateCamera) and set them.
+    ceiling_height_m: float = 2.5
+    camera_resolution_px: tuple[int, int] = (640, 480)
+    camera_focal_px: tuple[float, float] = (500.0, 500.0)
+    camera_center_px: tuple[float, float] = (319.5, 239.5)
+    camera_distortion: tuple[float, ...] = (-0.12, 0.03, 0.0005, -0.0003, 0.0)
+    camera_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    camera_tilt_deg: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         for name in ("wheel_base_m", "wheel_diameter_m", "counts_per_rev", "footprint_radius_m",
-                     "light_bumper_range_m", "max_wheel_speed_mm_s", "camera_height_m"):
+                     "light_bumper_range_m", "max_wheel_speed_mm_s", "camera_height_m",
+                     "ceiling_height_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise RobotConfigError(f"{name} must be a non-negative number, got {v!r}")
@@ -96,6 +121,31 @@ class RobotConfig:
             raise RobotConfigError(f"light_bumper_deg needs {len(LIGHT_BUMPER_NAMES)} bearings, "
                                    f"got {len(angles)}")
         object.__setattr__(self, "light_bumper_deg", angles)
+        self._check_camera()
+
+    def _check_camera(self) -> None:
+        if not self.ceiling_height_m > self.camera_height_m:
+            raise RobotConfigError(f"ceiling_height_m ({self.ceiling_height_m}) must exceed "
+                                   f"camera_height_m ({self.camera_height_m})")
+        res = _sized("camera_resolution_px", self.camera_resolution_px, (2,))
+        if not all(v >= 1 and v == int(v) for v in res):
+            raise RobotConfigError(f"camera_resolution_px must be two positive integers, "
+                                   f"got {self.camera_resolution_px!r}")
+        object.__setattr__(self, "camera_resolution_px", (int(res[0]), int(res[1])))
+        focal = _sized("camera_focal_px", self.camera_focal_px, (2,))
+        if not all(v > 0 for v in focal):
+            raise RobotConfigError(f"camera_focal_px must be positive, got {self.camera_focal_px!r}")
+        object.__setattr__(self, "camera_focal_px", focal)
+        object.__setattr__(self, "camera_center_px",
+                           _sized("camera_center_px", self.camera_center_px, (2,)))
+        object.__setattr__(self, "camera_distortion",
+                           _sized("camera_distortion", self.camera_distortion, (4, 5, 8, 12, 14)))
+        object.__setattr__(self, "camera_mount", _sized("camera_mount", self.camera_mount, (3,)))
+        tilt = _sized("camera_tilt_deg", self.camera_tilt_deg, (2,))
+        if not all(abs(v) < 45.0 for v in tilt):
+            raise RobotConfigError(f"camera_tilt_deg must be within +-45 deg of vertical, "
+                                   f"got {self.camera_tilt_deg!r}")
+        object.__setattr__(self, "camera_tilt_deg", tilt)
 
     # -- derived quantities ---------------------------------------------------
     @property
@@ -128,6 +178,20 @@ class RobotConfig:
         if right:
             return math.radians(0.5 * (self.bumper_left_deg[0] + self.bumper_right_deg[0]))
         return None
+
+    def camera(self) -> Camera:
+        """The upward camera model (:class:`remmerg.glyphs.Camera`) of this config."""
+        (w, h), (fx, fy), (cx, cy) = self.camera_resolution_px, self.camera_focal_px, \
+            self.camera_center_px
+        mx, my, myaw = self.camera_mount
+        return Camera(int(w), int(h), fx, fy, cx, cy, tuple(self.camera_distortion),
+                      Rigid2D(mx, my, math.radians(myaw)),
+                      (math.radians(self.camera_tilt_deg[0]), math.radians(self.camera_tilt_deg[1])))
+
+    @property
+    def glyph_ceiling_height_m(self) -> float:
+        """Height of the ceiling above the camera's optical centre (m), what glyph fits use."""
+        return self.ceiling_height_m - self.camera_height_m
 
     # -- (de)serialisation ----------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -176,6 +240,14 @@ def _numbers(name: str, value: Any) -> tuple[float, ...]:
         raise RobotConfigError(f"{name} must be a list of numbers, got {value!r}") from exc
     if not all(math.isfinite(v) for v in out):
         raise RobotConfigError(f"{name} must be finite numbers, got {value!r}")
+    return out
+
+
+def _sized(name: str, value: Any, sizes: tuple[int, ...]) -> tuple[float, ...]:
+    out = _numbers(name, value)
+    if len(out) not in sizes:
+        want = " or ".join(map(str, sizes))
+        raise RobotConfigError(f"{name} needs {want} numbers, got {len(out)}")
     return out
 
 

@@ -52,6 +52,10 @@ class MapSource(ABC):
         """True when the map will not change any more (a replay that ended)."""
         return False
 
+    def status(self) -> dict[str, Any]:
+        """Source-specific counters for the node's status file (default: none)."""
+        return {}
+
     def close(self) -> None:  # noqa: B027 - optional hook, most sources hold nothing
         """Release hardware; the default has none."""
 
@@ -169,18 +173,30 @@ class RoombaSource(MapSource):
     """A real (or emulated) Roomba over serial: its bumps and footprint build the map.
 
     Drives with the simulator's Roomba-like explorer; odometry from the wheel
-    encoders (remmerg.node.roomba); mapping with the thesis's Bayes filter.
+    encoders (remmerg.node.roomba); mapping with the thesis's Bayes filter. With
+    a ``localizer`` (:class:`remmerg.node.camera.GlyphLocalizer`: upward camera
+    plus glyph map) the pose mapped with is odometry fused with glyph fixes,
+    in the odometry frame; without one it is odometry alone. ``roomba`` is an
+    already open driver (tests), instead of opening ``url``.
     """
 
     def __init__(self, url: str, *, config: Any = None, resolution: float = 0.1,
-                 seed: int = 0, drive: bool = True) -> None:
+                 seed: int = 0, drive: bool = True, localizer: Any = None,
+                 roomba: Any = None) -> None:
         from remmerg.mapping import FilterParams, Mapper
         from remmerg.sim import Explorer, ExplorerParams, RobotGeometry
 
         from .roomba import Roomba
 
-        self.roomba = Roomba.open(url, **({"config": config} if config else {}))
-        self.roomba.start()
+        self.localizer = localizer
+        try:
+            self.roomba = roomba if roomba is not None else \
+                Roomba.open(url, **({"config": config} if config else {}))
+            self.roomba.start()
+        except BaseException:
+            if localizer is not None:
+                localizer.close()
+            raise
         cfg = self.roomba.config
         geometry = RobotGeometry()
         self.geometry = geometry
@@ -189,6 +205,7 @@ class RoombaSource(MapSource):
         self.drive = drive
         self.timeouts = 0
         self._t = 0.0
+        self._pose: Rigid2D = self.roomba.pose
 
     def advance(self, dt: float) -> bool:
         from .roomba import RoombaTimeout
@@ -202,8 +219,12 @@ class RoombaSource(MapSource):
             self.roomba.resume_stream()
             return False
         bump = None
+        # poll() integrated every frame already, so one pose serves the whole batch
+        p = self._pose = self.roomba.pose if self.localizer is None else \
+            self.localizer.update(self.roomba.pose)
+        if self.localizer is not None:
+            self.map_to_world = self.localizer.map_to_world
         for f in frames:
-            p = self.roomba.pose
             self.mapper.update_footprint(p.x, p.y)
             bearing = self.roomba.config.contact_bearing(f.bump_left, f.bump_right)
             if bearing is not None:
@@ -221,8 +242,15 @@ class RoombaSource(MapSource):
 
     @property
     def pose(self) -> Rigid2D | None:
-        return self.roomba.pose
+        return self.roomba.pose if self.localizer is None else self._pose
+
+    def status(self) -> dict[str, Any]:
+        return {} if self.localizer is None else {"glyphs": self.localizer.stats()}
 
     def close(self) -> None:
-        self.roomba.close()
+        try:
+            self.roomba.close()
+        finally:
+            if self.localizer is not None:
+                self.localizer.close()
 
