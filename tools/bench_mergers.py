@@ -265,12 +265,14 @@ def _timing_table(cfg: BenchConfig) -> str:
     for n in cfg.sizes:
         a, b = _timing_pair(_timing_world(path, n), n)
         for name in cfg.mergers:
-            ts = []
+            ts, cs = [], []
             for _ in range(cfg.reps):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 get_merger(name).propose(a, b, (), opts)
                 ts.append(time.perf_counter() - t0)
-            cols[name].append(f"{1000 * statistics.median(ts):.0f} ms")
+                cs.append(time.process_time() - c0)
+            cols[name].append(f"{1000 * statistics.median(ts):.0f} ms "
+                              f"({1000 * statistics.median(cs):.0f} ms CPU)")
         print(f"timing {n}^2 done", file=sys.stderr, flush=True)
     for name in cfg.mergers:
         lines.append(f"| {name} | " + " | ".join(cols[name]) + " |")
