@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -189,50 +189,77 @@ class AutoMerger(LocalMerger):
         finally:
             self._rejected = ()
 
+    def _settle(self, a: OccupancyGrid, b: OccupancyGrid, pool: list[Candidate],
+                options: MergeOptions, run: _Run) -> list[Candidate]:
+        """``pool`` with its best sharpened (:func:`sharpen_best`), once per candidate
+        and never for a merger that sharpened its own result."""
+        if self.sharpen_margin is None or not pool:
+            return pool
+        best = max(pool, key=lambda c: c.score)
+        if best.merger in run.sharpened or any(best is c for c in run.settled):
+            return pool
+        t0 = time.perf_counter()
+        out = sharpen_best(a, b, pool, options, self.sharpen_margin)
+        run.stats["time_sharpen"] = run.stats.get("time_sharpen", 0.0) + time.perf_counter() - t0
+        run.settled += [best] + [c for c in out if not any(c is o for o in pool)]
+        return out
+
     def _propose(self, a: OccupancyGrid, b: OccupancyGrid,
                  options: MergeOptions) -> list[Candidate] | MergeResult:
         names = self.mergers()
         if not names:
             return MergeResult((), "no local merger is registered", self.name)
         start = time.perf_counter()
+        run = _Run()
         pool: list[Candidate] = []
         tops: list[Candidate] = []  # best candidate of each merger run so far
-        reasons: list[str] = []
-        sharpened: set[str] = set()  # mergers that sharpened their own candidates
-        stats: dict[str, float] = {}
         for i, name in enumerate(names):
             left = None if options.time_budget is None else \
                 options.time_budget - (time.perf_counter() - start)
             if left is not None and left <= 0 and i > 0:
-                reasons.append(f"{name}: skipped, time budget spent")
+                run.reasons.append(f"{name}: skipped, time budget spent")
                 break
             t0 = time.perf_counter()
             res = get_merger(name).propose(a, b, self._rejected, replace(options, time_budget=left))
-            stats[f"time_{name}"] = time.perf_counter() - t0
-            stats["ran"] = float(i + 1)
+            run.stats[f"time_{name}"] = time.perf_counter() - t0
+            run.stats["ran"] = float(i + 1)
             if not res:
-                reasons.append(f"{name}: {res.reason}")
+                run.reasons.append(f"{name}: {res.reason}")
                 continue
             pool.extend(c if c.merger else replace(c, merger=name) for c in res.candidates)
             if res.stats.get("sharpened", 0.0) >= 1.0:
-                sharpened.add(name)
+                run.sharpened.add(name)
             if self.stop_at_threshold and res.best is not None and \
                     any(self._agree(b, res.best, c) for c in tops):
                 break
             if res.best is not None:
                 tops.append(res.best)
-            if self.stop_at_threshold and (res.accepted(options.threshold) or self._trusted(res)):
+            accepted = res.accepted(options.threshold)
+            if self.stop_at_threshold and accepted:
+                # Stop on the pose auto will return: a best that sharpening drops
+                # below the threshold leaves the decision to the next merger.
+                pool = self._settle(a, b, pool, options, run)
+                accepted = max(c.score for c in pool) >= options.threshold
+            if self.stop_at_threshold and (accepted or self._trusted(res)):
                 break
         if not pool:
-            return MergeResult((), "; ".join(reasons), self.name, stats)
-        if self.sharpen_margin is not None and \
-                max(pool, key=lambda c: c.score).merger not in sharpened:
-            t0 = time.perf_counter()
-            pool = sharpen_best(a, b, pool, options, self.sharpen_margin)
-            stats["time_sharpen"] = time.perf_counter() - t0
+            return MergeResult((), "; ".join(run.reasons), self.name, run.stats)
+        pool = self._settle(a, b, pool, options, run)
         best = max(pool, key=lambda c: c.score)
-        stats["best_index"] = float(names.index(best.merger)) if best.merger in names else -1.0
-        return MergeResult(tuple(pool), "", self.name, stats)
+        run.stats["best_index"] = float(names.index(best.merger)) if best.merger in names else -1.0
+        return MergeResult(tuple(pool), "", self.name, run.stats)
+
+
+@dataclass
+class _Run:
+    """What one proposal has done so far."""
+
+    stats: dict[str, float] = field(default_factory=dict)
+    reasons: list[str] = field(default_factory=list)
+    #: Mergers that sharpened their own candidates.
+    sharpened: set[str] = field(default_factory=set)
+    #: Candidates already sharpened by auto (or kept after trying).
+    settled: list[Candidate] = field(default_factory=list)
 
 
 register_merger("auto", AutoMerger)

@@ -6,6 +6,7 @@ import math
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from test_features import RES, assert_close, make_pair, room
 
 from remmerg.auto import AutoMerger, sharpen_best
@@ -152,3 +153,24 @@ def test_sharpen_best_leaves_a_best_at_the_ceiling_alone() -> None:
     a, b, truth = make_pair(room("curved"), 33.0, (0.5, 0.5))
     cand = _offset_candidate(a, b, truth)
     assert sharpen_best(a, b, [cand], MergeOptions(), floor=0.0, ceiling=cand.score) == [cand]
+
+
+def test_a_best_that_sharpening_drops_below_the_threshold_does_not_stop_auto(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import remmerg.auto as auto_module
+
+    a, b, _ = make_pair(room("clutter"), 120.0, (0.3, 0.0))
+    first = get_merger("correlation").propose(a, b)
+    assert first.best is not None
+    opts = MergeOptions(threshold=first.best.score - 0.01)
+    order = ("correlation", "features")
+    assert AutoMerger(order, trust={}).propose(a, b, (), opts).stats["ran"] == 1.0
+
+    def lowered(a: OccupancyGrid, b: OccupancyGrid, pool: list[Candidate], options: MergeOptions,
+                margin: float) -> list[Candidate]:
+        top = max(pool, key=lambda c: c.score)
+        return [replace(c, score=c.score - 0.02) if c is top else c for c in pool]
+
+    monkeypatch.setattr(auto_module, "sharpen_best", lowered)
+    result = AutoMerger(order, trust={}).propose(a, b, (), opts)
+    assert result.stats["ran"] == 2.0 and "time_features" in result.stats
