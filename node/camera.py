@@ -136,7 +136,7 @@ class _Paced(FrameSource):
 
     def _end(self) -> None:
         self._ended = True
-        log.info("camera %s: replay ended after %d frames", self.name, self.frames_read)
+        log.debug("camera %s: replay ended after %d frames", self.name, self.frames_read)
 
     @abstractmethod
     def _read(self, index: int) -> tuple[int, Frame] | None:
