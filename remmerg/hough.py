@@ -119,9 +119,10 @@ class HoughParams:
     #: spectrum); it keeps dense clutter from masking the walls.
     spectrum_highpass_m: float = 0.5
     #: Occupied cells (at most) the Hough transform of each map is computed from (a
-    #: fixed random subset): 2000 instead of 4000 found the same pairs on the fleets of
-    #: docs/bench/pair.md (seeds 0-2 and 100-101) at half the cost.
-    spectrum_points: int = 2000
+    #: fixed random subset). 2000 found the same pairs on the fleets of
+    #: docs/bench/pair.md for half the cost (~4 ms at 1000^2), but one right merge
+    #: scored 0.961 instead of 0.970 and lost to the acceptance rule's ambiguity guard.
+    spectrum_points: int = 4000
     #: Below this :func:`line_structure` a map has no clear straight lines (with the
     #: high-pass: building maps 1-50, clutter, blobs and round rooms 0.1-0.5).
     min_line_structure: float = 0.6
