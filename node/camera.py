@@ -26,6 +26,7 @@ import math
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -80,6 +81,8 @@ class FrameSource(ABC):
         self.name = name
         self.frames_read = 0
         self.unreadable = 0
+        #: monotonic time (s) at which the frame ``latest()`` returned last was taken
+        self.stamp: float | None = None
 
     @abstractmethod
     def latest(self) -> Frame | None:
@@ -132,6 +135,7 @@ class _Paced(FrameSource):
             return self._end()
         self._next = got[0] + 1
         self.frames_read += 1
+        self.stamp = self._t0 + got[0] / self.fps
         return got[1]
 
     def _end(self) -> None:
@@ -213,6 +217,7 @@ class DeviceCamera(FrameSource):
         self._lock = threading.Lock()
         self._frame: Frame | None = None
         self._seq = self._taken = 0
+        self._stamp: float | None = None
         self._stop = threading.Event()
         self._dead = False
         self._thread = threading.Thread(target=self._run, name=f"camera-{index}", daemon=True)
@@ -232,14 +237,16 @@ class DeviceCamera(FrameSource):
                 continue
             failures = 0
             with self._lock:
+                # stamped when the driver handed it over: its own latency is not known
                 self._frame, self._seq = np.asarray(frame, np.uint8), self._seq + 1
+                self._stamp = time.monotonic()
 
     def latest(self) -> Frame | None:
         with self._lock:
             if self._seq == self._taken or self._frame is None:
                 return None
             self._taken = self._seq
-            frame = self._frame
+            frame, self.stamp = self._frame, self._stamp
         self.frames_read += 1
         return frame
 
@@ -305,10 +312,15 @@ class GlyphLocalizer:
         above the camera's optical centre (m).
     fuser
         The glyph/odometry fuser (default: :class:`GlyphOdometryFuser` defaults).
+    clock
+        The clock of the frames' stamps (default: the frame source's, else
+        ``time.monotonic``). A fix is taken where the robot was when its frame
+        was taken, and carried to now by the odometry since then.
     """
 
     def __init__(self, frames: FrameSource, glyph_map: GlyphMap, camera: Camera,
-                 ceiling_height: float, *, fuser: GlyphOdometryFuser | None = None) -> None:
+                 ceiling_height: float, *, fuser: GlyphOdometryFuser | None = None,
+                 clock: Callable[[], float] | None = None) -> None:
         if not ceiling_height > 0:
             raise CameraSpecError(f"ceiling height above the camera must be positive, got {ceiling_height}")
         self.frames, self.glyph_map, self.camera = frames, glyph_map, camera
@@ -318,19 +330,25 @@ class GlyphLocalizer:
         self.map_to_world: Rigid2D | None = None
         self.last_fix: GlyphFix | None = None
         self.frames_seen = self.no_glyph = 0
+        self.clock: Callable[[], float] = clock or getattr(frames, "clock", time.monotonic)
         self._odom = Rigid2D.identity()
+        self._history: deque[tuple[float, Rigid2D]] = deque(maxlen=256)   # (time, odometry)
         self._ended_logged = False
 
     def update(self, odometry: Rigid2D) -> Rigid2D:
         """Feed the odometry pose and the newest frame; the pose to map with."""
         delta = self._odom.inverse() @ odometry
         self._odom = odometry
+        self._history.append((self.clock(), odometry))
         refused = self.fuser.refused
-        world = self.fuser.update(delta, self._fix())
-        if self.fuser.refused > refused and (self.fuser.refused <= 5 or self.fuser.refused % 100 == 0):
+        fix = self._fix()
+        if fix is not None and self.frames.stamp is not None:
+            fix = fix @ (self._odometry_at(self.frames.stamp).inverse() @ odometry)
+        world = self.fuser.update(delta, fix)
+        if fix is not None and self.fuser.refused > refused and \
+                (self.fuser.refused <= 5 or self.fuser.refused % 100 == 0):
             log.warning("glyph fix #%d refused: %.2f m from the odometry prediction",
-                        self.fuser.refused, self.fuser.pose.distance(self.last_fix.pose)[0]
-                        if self.last_fix else math.nan)
+                        self.fuser.refused, self.fuser.pose.distance(fix)[0])
         if self.map_to_world is None:
             if not self.fuser.localized:
                 return odometry
@@ -339,6 +357,19 @@ class GlyphLocalizer:
             log.info("first glyph fix: glyphs %s, map frame at (%.3f, %.3f, %.1f deg) in the glyph frame",
                      list(self.last_fix.ids) if self.last_fix else [], m.x, m.y, math.degrees(m.yaw))
         return self.map_to_world.inverse() @ world
+
+    def _odometry_at(self, t: float) -> Rigid2D:
+        """The odometry pose at time ``t``, interpolated in the recent history."""
+        hist = self._history
+        if t >= hist[-1][0]:
+            return hist[-1][1]
+        if t <= hist[0][0]:
+            return hist[0][1]
+        k = next(i for i in range(len(hist) - 1, 0, -1) if hist[i - 1][0] <= t)
+        (t0, a), (t1, b) = hist[k - 1], hist[k]
+        f = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+        d = a.inverse() @ b   # small: one tick of motion, so linear interpolation is enough
+        return a @ Rigid2D(f * d.x, f * d.y, f * d.yaw)
 
     def _fix(self) -> Rigid2D | None:
         frame = self.frames.latest()

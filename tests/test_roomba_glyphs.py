@@ -211,3 +211,33 @@ def test_frames_of_another_size_than_configured_stop_with_one_line(tmp_path):
     with pytest.raises(CameraSpecError, match="frames are 160x120 but the robot config's "
                                               "camera_resolution_px is 320x240"):
         loc.update(Rigid2D.identity())
+
+
+class Unstamped(ImageDirectory):
+    """The same replay, but frames come without capture times (no lag compensation)."""
+
+    def latest(self):
+        frame = super().latest()
+        self.stamp = None
+        return frame
+
+
+@pytest.mark.parametrize("stamped", [True, False])
+def test_a_late_frame_is_applied_where_the_robot_was_when_it_was_taken(frames_dir, stamped):
+    truth = true_path()
+    odom, want = drifting_odometry(truth), in_map_frame(truth)
+    half_true = [p @ Rigid2D(0.05, 0.0, 0.025) for p in want]            # half a step later
+    half_odom = [p @ Rigid2D(1.04 * 0.05, 0.0, 0.025 + 0.003) for p in odom]
+    clock = Clock()
+    frames = (ImageDirectory if stamped else Unstamped)(frames_dir, fps=FPS, clock=clock)
+    loc = GlyphLocalizer(frames, GLYPHS, CONFIG.camera(), CONFIG.glyph_ceiling_height_m)
+    errors = []
+    loc.update(odom[0])                            # frame 0, read as it is taken
+    for k in range(10):                            # glyphs in view all along
+        clock.t = (k + 0.5) / FPS                  # frame k is read half a step (50 ms, 5 cm) late
+        errors.append(loc.update(half_odom[k]).distance(half_true[k])[0])
+    assert loc.fuser.fixes == 10
+    if stamped:
+        assert max(errors[1:]) < 0.01
+    else:
+        assert min(errors[1:]) > 0.03              # the 5 cm travelled since the frame was taken
