@@ -6,8 +6,10 @@ import math
 
 import cv2
 import numpy as np
+import pytest
 
-from remmerg.grid import Lattice
+from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_grid
+from remmerg.hough import HoughMerger, HoughParams, _Search
 from remmerg.hough_grids import CellTable, MapView, WallField, chamfer_table
 from remmerg.transform import Rigid2D
 
@@ -110,3 +112,62 @@ def test_chamfer_table_equals_the_distance_transform_formula():
         got = chamfer_table(view, falloff)
         assert (got.rows, got.cols) == occ.shape
         assert np.array_equal(got.values(), want)
+
+
+def _room(res: float = 0.05) -> OccupancyGrid:
+    """An 8 x 6 m floor: outer walls, two inner walls with doors, two boxes."""
+    s = np.full((140, 180), UNKNOWN, np.int8)
+    s[10:130, 10:170] = FREE
+    s[10, 10:170] = s[129, 10:170] = s[10:130, 10] = s[10:130, 169] = OCCUPIED
+    s[10:70, 80] = s[90:130, 80] = OCCUPIED
+    s[70, 80:140] = s[70, 155:170] = OCCUPIED
+    s[30:40, 30:45] = s[100:108, 120:150] = OCCUPIED
+    return OccupancyGrid.from_states(s, res)
+
+
+def _pair(yaw_deg: float) -> tuple[OccupancyGrid, OccupancyGrid, Rigid2D]:
+    a = _room()
+    truth = Rigid2D(1.2, -0.7, math.radians(yaw_deg))
+    # b: the same floor seen from a frame B (p_A = truth p_B), on its own lattice.
+    lat_b = Lattice((200, 200), 0.05, truth.inverse() @ Rigid2D(-1.0, -1.0, 0.0))
+    return a, warp_grid(a, truth.inverse(), lat_b), truth
+
+
+def _search(a: OccupancyGrid, b: OccupancyGrid, **kw: float) -> tuple[_Search, WallField]:
+    search = _Search(a, b, HoughParams(**kw))  # type: ignore[arg-type]
+    return search, WallField(search.va, search.vb.pocc_pts, search.params.correlation_cells)
+
+
+@pytest.mark.parametrize("off_deg", [0.0, 1.4, -1.6])
+def test_turn_search_climbs_to_the_best_step(off_deg):
+    a, b, truth = _pair(33.0)
+    search, field = _search(a, b, turn_search_ratio=0.0)
+    yaw0 = truth.yaw + math.radians(off_deg)
+    centre = search._turn_step(field, yaw0, (True, True))
+    turns = search._best_turns(field, yaw0, centre, (True, True))
+    assert [round(math.degrees(t[1] - turns[0][1]), 6) for t in turns] == [0.0, 180.0]
+    # Every step, tried exhaustively: the climb ends on the best one here.
+    steps = [search._turn_step(field, yaw0 + math.radians(d), (True, True)) for d in (-2, -1, 0, 1, 2)]
+    for k in (0, 1):
+        peaks = [s[k][0] for s in steps]
+        assert turns[k][0] == max(peaks)
+    # The true turn's step lies within half a step of the truth.
+    assert abs(math.degrees(turns[0][1] - truth.yaw)) <= 0.5 + 1e-9
+
+
+def test_turns_below_the_ratio_are_not_climbed():
+    a, b, truth = _pair(33.0)
+    search, field = _search(a, b)
+    yaw0 = truth.yaw + math.radians(1.4)
+    centre = search._turn_step(field, yaw0, (True, True))
+    turns = search._best_turns(field, yaw0, centre, (False, False))
+    assert [t[1] for t in turns] == [yaw0, yaw0 + math.pi]
+    assert [t[0] for t in turns] == [c[0] for c in centre if c is not None]
+
+
+def test_merger_finds_the_pair_used_above():
+    a, b, truth = _pair(33.0)
+    result = HoughMerger().propose(a, b)
+    assert result and result.best is not None
+    d, ang = result.best.transform.distance(truth)
+    assert d <= 2 * a.resolution and math.degrees(ang) <= 1.0
