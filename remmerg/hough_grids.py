@@ -302,12 +302,16 @@ SIM = 4096.0
 def agreement_tables(v: MapView) -> tuple[CellTable, CellTable]:
     """Tables for the other map's occupied and free cells landing on ``v``'s pooled grid."""
     k = np.ones((3, 3), np.uint8)
-    known = v.pocc | v.pfree
-    near_occ = cv2.dilate(v.pocc.view(np.uint8), k).astype(bool)
-    near_free = cv2.dilate(v.pfree.view(np.uint8), k).astype(bool)
-    t_occ = known + SIM * (known & near_occ)
-    t_free = known + SIM * (known & near_free)
-    return CellTable(t_occ.astype(np.float32), v.plat), CellTable(t_free.astype(np.float32), v.plat)
+    known = (v.pocc | v.pfree).view(np.uint8)
+    # Codes 0 (unknown), 1 (known), 2 (known and near the state); values 0, 1, 1 + SIM.
+    lut = np.array([0.0, 1.0, 1.0 + SIM], np.float32)
+    tables = []
+    for mask in (v.pocc, v.pfree):
+        near = np.asarray(cv2.dilate(mask.view(np.uint8), k), np.uint8)
+        code = known + (known & near)
+        padded = np.asarray(cv2.copyMakeBorder(code, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0), np.uint8)
+        tables.append(CellTable.from_codes(padded, lut, v.plat))
+    return tables[0], tables[1]
 
 
 def split_counts(sums: FloatArray) -> tuple[FloatArray, FloatArray]:

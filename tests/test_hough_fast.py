@@ -10,7 +10,15 @@ import pytest
 
 from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_grid
 from remmerg.hough import HoughMerger, HoughParams, _Search
-from remmerg.hough_grids import CellTable, MapView, WallField, chamfer_table
+from remmerg.hough_grids import (
+    SIM,
+    CellTable,
+    MapView,
+    WallField,
+    agreement_tables,
+    chamfer_table,
+    split_counts,
+)
 from remmerg.transform import Rigid2D
 
 
@@ -171,3 +179,20 @@ def test_merger_finds_the_pair_used_above():
     assert result and result.best is not None
     d, ang = result.best.transform.distance(truth)
     assert d <= 2 * a.resolution and math.degrees(ang) <= 1.0
+
+
+def test_agreement_tables_pack_known_and_agreeing_counts():
+    rng = np.random.default_rng(13)
+    occ = rng.random((50, 70)) < 0.1
+    free = (rng.random((50, 70)) < 0.6) & ~occ
+    lat = Lattice(occ.shape, 0.1)
+    view = MapView(lat, lat, occ, occ, free)
+    known = occ | free
+    for table, mask in zip(agreement_tables(view), (occ, free), strict=True):
+        near = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        want = np.pad((known + SIM * (known & near)).astype(np.float32), 1).ravel()
+        assert np.array_equal(table.values(), want)
+        # Summed at points, the two counts come apart again.
+        pts = lat.cell_to_world(*np.nonzero(np.ones_like(occ))).reshape(-1, 2)
+        agree, seen = split_counts(table.sums(pts, np.zeros((1, 3))))
+        assert seen[0] == known.sum() and agree[0] == (known & near).sum()
