@@ -126,13 +126,15 @@ class _Paced(FrameSource):
         due = int((now - self._t0) * self.fps + 1e-9)
         if self.count is not None:
             if self._next >= self.count:
-                return self._end()
+                self._end()
+                return None
             due = min(due, self.count - 1)
         if due < self._next:
             return None
         got = self._read(due)
         if got is None:
-            return self._end()
+            self._end()
+            return None
         self._next = got[0] + 1
         self.frames_read += 1
         self.stamp = self._t0 + got[0] / self.fps
@@ -330,7 +332,8 @@ class GlyphLocalizer:
         self.map_to_world: Rigid2D | None = None
         self.last_fix: GlyphFix | None = None
         self.frames_seen = self.no_glyph = 0
-        self.clock: Callable[[], float] = clock or getattr(frames, "clock", time.monotonic)
+        own: Callable[[], float] = getattr(frames, "clock", time.monotonic)
+        self.clock = clock or own
         self._odom = Rigid2D.identity()
         self._history: deque[tuple[float, Rigid2D]] = deque(maxlen=256)   # (time, odometry)
         self._ended_logged = False
