@@ -16,10 +16,12 @@ re-evaluation of changed maps (new map versions are then reflected) and right
 after each accepted merge, reserving each such version in the state file first.
 Inside an iteration it also keeps reading its mailbox: a new map version is
 decoded, stored and served at once, and noted as pending; the engine takes it in
-at the next iteration, which then starts without pause. With an engine whose
-``iterate`` accepts ``should_stop`` (checked after each merge attempt) the
-running iteration ends early once a pending map has waited ``--map-wait``
-seconds; without that hook the map waits for the iteration's end.
+at the next iteration, which then starts without pause. The engine's
+``should_stop`` hook (asked after re-evaluation and after each merge attempt)
+ends the running iteration once a pending map has waited ``--map-wait`` seconds
+(0.25 by default: at 32 robots that keeps the merge attempts per second of an
+unbounded wait, with a quarter of its p95 latency); with an engine without the
+hook (checked by signature) the map waits for the iteration's end.
 
 One merger per fleet is designated, the others stand by (see
 :mod:`remmerg.node.designation` for the rules: liveliness tokens, a start-up
@@ -207,9 +209,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="seconds to look for other mergers and the latest tree at start")
     p.add_argument("--idle", type=float, default=5.0,
                    help="iterate at least this often (s) even without new data")
-    p.add_argument("--map-wait", type=float, default=0.25,
+    p.add_argument("--map-wait", type=float, default=os.environ.get("REMMERG_MAP_WAIT", "0.25"),
                    help="end a running iteration early once a new map version waited this long (s); "
-                        "needs an engine with the should_stop hook (default 0.25)")
+                        "needs an engine with the should_stop hook (default 0.25; env REMMERG_MAP_WAIT)")
     p.add_argument("--status", type=Path, default=None, help="write a JSON status file here")
     p.add_argument("--partial-trees", choices=("on", "off"),
                    default=os.environ.get("REMMERG_PARTIAL_TREES", "on"),

@@ -6,8 +6,8 @@ latest map of every robot, runs engine iterations, builds the versioned tree
 messages and keeps the state file. Tests drive it in-process.
 
 Inside an iteration the node keeps reading its mailbox (through :attr:`poll`,
-called from the engine's progress callback and, when the engine has it, from its
-``should_stop`` hook): a new map version is stored and served at once, and given
+called from the engine's progress callback and from its ``should_stop`` hook, when
+the engine has that): a new map version is stored and served at once, and given
 to the engine when the iteration ends, so the next iteration starts with it.
 """
 
@@ -70,10 +70,8 @@ class MergerNode:
         #: robot -> latest valid map payload; replaced (copy on write), never mutated,
         #: because the queryable thread reads it
         self.raw_maps: dict[str, bytes] = {}
-        self.malformed = 0
+        self.malformed, self.iterations, self.iteration_errors = 0, 0, 0
         self.overflow = 0  # samples the mailbox dropped under a flood
-        self.iterations = 0
-        self.iteration_errors = 0
         self.iter_seconds = 0.0
         self.max_seen = 0
         self.latest: bytes | None = None  # read by the queryable thread
@@ -87,8 +85,8 @@ class MergerNode:
         #: called inside an iteration to hand the mailbox's contents to the node
         #: (``on_map`` then defers new versions to the next iteration); set by the run loop
         self.poll: Callable[[], None] | None = None
-        self.partial_trees = 0
-        self.stopped_early = 0  # iterations the engine ended early for a new map
+        self.partial_trees, self.stopped_early = 0, 0  # stopped_early: should_stop said yes
+        self.attempts = 0  # merge attempts ("propose" events) of all iterations
         self._live: list[Any] = []  # events of the running iteration so far
         self._iterating = False
         self._deferred: dict[str, float] = {}  # robot -> when its new version arrived
@@ -275,6 +273,7 @@ class MergerNode:
             return None  # failed, or stepped down meanwhile: the other merger publishes
         for e in events:
             self.events.append(_event_dict(e))
+            self.attempts += e.kind == "propose"
             if e.kind in ("accept", "delete", "reject"):
                 log.info("%s", e.line())
         summary = self.engine.summary()
@@ -355,6 +354,7 @@ class MergerNode:
                 "malformed": self.malformed, "overflow": self.overflow,
                 "iteration_errors": self.iteration_errors, "alive": sorted(self.alive),
                 "partial_trees": self.partial_trees, "stopped_early": self.stopped_early,
+                "attempts": self.attempts,
                 "mergers": sorted(self.mergers), "map_versions": e.map_versions(),
                 "hypotheses": len(e.tree.hypotheses), "rejected": len(e.rejected),
                 "history_total": e.history.total(), "missing_maps": e.missing_maps()}

@@ -17,7 +17,9 @@ has the reasons and measurements behind each change to Carpin's method:
 4. For each rotation, translations from Carpin's X/Y spectra (occupied points
    projected onto the dominant direction of ``a`` and its normal, projections
    cross-correlated) and from a 2-D FFT correlation of b's walls with a's wall
-   field, which holds for partly overlapping maps.
+   field, which holds for partly overlapping maps. A rotation and its ``+ pi``
+   twin share each correlation's forward DFT (the twin's is a convolution), and
+   the turn search around each rotation climbs outwards from the spectrum's peak.
 5. Every (rotation, translation) pair is ranked by a coarse EvaLIM on sampled
    cells, the best are refined to sub-cell / sub-degree precision by a pattern
    search on a chamfer score, scored by EvaLIM (one
@@ -63,6 +65,8 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+#: One turn of the turn search: (correlation peak, yaw, correlation, raster origin).
+_Turn = tuple[float, float, NDArray[np.float32], FloatArray]
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,9 +89,16 @@ class HoughParams:
     #: (``turn_search_steps`` per side) by the peak of the 2-D wall correlation;
     #: 0 keeps the spectrum's peak. With bent walls a spectrum peak can miss by
     #: 1.5-2.5 degrees; on the dev fleets this found 92 instead of 87 of 100 pairs
-    #: and cut false accepts from 7 to 5 of 147, for 35 % more time.
+    #: and cut false accepts from 7 to 5 of 147, for 35 % more time. Each side is
+    #: climbed from 0 and left once the peak stops rising (on the fleets of
+    #: docs/bench/pair.md the same results as trying every step, ~18 % fewer DFTs).
     turn_search_deg: float = 2.0
     turn_search_steps: int = 2
+    #: Only turns whose correlation peak at the spectrum's rotation reaches this
+    #: fraction of the best turn's are searched (0: all). 0.5 and 0.6 gave the same
+    #: results as 0 on the fleets of docs/bench/pair.md (seeds 0-2 and 100-101) with
+    #: 40 % fewer DFTs; 0.7 one more false accept.
+    turn_search_ratio: float = 0.5
     #: A rotation peak must reach this fraction of the best peak's correlation.
     rotation_peak_ratio: float = 0.3
     #: Translation peaks kept per projection axis.
@@ -107,6 +118,11 @@ class HoughParams:
     #: Width (metres) of the rho high-pass of the Hough transform (0: Carpin's plain
     #: spectrum); it keeps dense clutter from masking the walls.
     spectrum_highpass_m: float = 0.5
+    #: Occupied cells (at most) the Hough transform of each map is computed from (a
+    #: fixed random subset). 2000 found the same pairs on the fleets of
+    #: docs/bench/pair.md for half the cost (~4 ms at 1000^2), but one right merge
+    #: scored 0.961 instead of 0.970 and lost to the acceptance rule's ambiguity guard.
+    spectrum_points: int = 4000
     #: Below this :func:`line_structure` a map has no clear straight lines (with the
     #: high-pass: building maps 1-50, clutter, blobs and round rooms 0.1-0.5).
     min_line_structure: float = 0.6
@@ -129,62 +145,97 @@ class HoughParams:
 class _Search:
     """The candidate search of one pair (see the module docstring for the steps)."""
 
-    def __init__(self, a: OccupancyGrid, b: OccupancyGrid, params: HoughParams) -> None:
+    def __init__(self, a: OccupancyGrid, b: OccupancyGrid, params: HoughParams,
+                 states: tuple[NDArray[np.int8], NDArray[np.int8]] | None = None) -> None:
         self.params = params
         self.res = min(a.resolution, b.resolution)
         k_a, k_b = a.resolution / self.res, b.resolution / self.res
         longest = max(max(a.shape) * k_a, max(b.shape) * k_b)
         self.pool = max(1, math.ceil(longest / params.search_cells))
-        self.va = map_view(a, self.res, self.pool)
-        self.vb = map_view(b, self.res, self.pool)
+        sa, sb = states if states is not None else (None, None)
+        self.va = map_view(a, self.res, self.pool, sa)
+        self.vb = map_view(b, self.res, self.pool, sb)
         self.sres = self.res * self.pool
         n = params.sample_points
-        self.b_fine = subsample(self.vb.occ_pts, n)
-        self.a_fine = subsample(self.va.occ_pts, n)
-        self.centroid_b = self.vb.occ_pts.mean(axis=0) if len(self.vb.occ_pts) else np.zeros(2)
+        self.b_fine = self.vb.occ_sample(n)
+        self.a_fine = self.va.occ_sample(n)
+        self.centroid_b = self.vb.occ_centroid
 
     # -- 1-4: spectra, rotations, translations --------------------------------
     def spectra(self) -> tuple[FloatArray, FloatArray]:
         nb = self.params.theta_bins
         hp_m = self.params.spectrum_highpass_m
         hp = 0 if hp_m <= 0 else max(5, round(hp_m / self.sres)) | 1
-        return (hough_spectrum(self.va.pocc_pts, self.sres, nb, highpass=hp),
-                hough_spectrum(self.vb.pocc_pts, self.sres, nb, highpass=hp))
+        n = self.params.spectrum_points
+        return (hough_spectrum(self.va.pocc_pts, self.sres, nb, highpass=hp, max_points=n),
+                hough_spectrum(self.vb.pocc_pts, self.sres, nb, highpass=hp, max_points=n))
 
     def raw_candidates(self, hs_a: FloatArray, rotations: list[float]) -> FloatArray:
-        """(C, 3) poses (x, y, yaw) from the projection correlations of each rotation."""
+        """(C, 3) poses (x, y, yaw) from the projection correlations of each rotation.
+
+        Each rotation is also taken + pi (its twin shares the correlation's DFT).
+        """
         p = self.params
         phi = float(np.argmax(hs_a)) * math.pi / len(hs_a)
         u = np.array([math.cos(phi), math.sin(phi)])
         v = np.array([-u[1], u[0]])
         pa = self.va.pocc_pts
+        pa_u, pa_v = pa @ u, pa @ v
         hp = max(1, round(p.highpass_m / self.sres)) | 1
         field = WallField(self.va, self.vb.pocc_pts, p.correlation_cells)
         out = []
-        for yaw0 in rotations:
-            yaw, pb = self._best_turn(field, yaw0)
-            tu = projection_offsets(pa @ u, pb @ u, self.sres, peaks=p.translation_peaks, highpass=hp)
-            tv = projection_offsets(pa @ v, pb @ v, self.sres, peaks=p.translation_peaks, highpass=hp)
-            for du in tu:
-                for dv in tv:
-                    t = du * u + dv * v
+        centres = [self._turn_step(field, yaw0, (True, True)) for yaw0 in rotations]
+        top = max((c[0] for cs in centres for c in cs if c is not None), default=0.0)
+        for yaw0, centre in zip(rotations, centres, strict=True):
+            climb = tuple(c is not None and c[0] >= p.turn_search_ratio * top for c in centre)
+            for _, yaw, corr, lo_b in self._best_turns(field, yaw0, centre, climb):  # type: ignore[arg-type]
+                pb = Rigid2D(0.0, 0.0, yaw).apply(self.vb.pocc_pts)
+                tu = projection_offsets(pa_u, pb @ u, self.sres, peaks=p.translation_peaks, highpass=hp)
+                tv = projection_offsets(pa_v, pb @ v, self.sres, peaks=p.translation_peaks, highpass=hp)
+                for du in tu:
+                    for dv in tv:
+                        t = du * u + dv * v
+                        out.append((t[0], t[1], yaw))
+                for t in field.peak_offsets(corr, lo_b, p.correlation_peaks):
                     out.append((t[0], t[1], yaw))
-            for t in field.offsets(pb, p.correlation_peaks):
-                out.append((t[0], t[1], yaw))
         return np.array(out, np.float64).reshape(-1, 3)
 
-    def _best_turn(self, field: WallField, yaw: float) -> tuple[float, FloatArray]:
-        """The rotation near ``yaw`` (within ``turn_search_deg``) whose wall correlation peaks highest."""
-        best = (-np.inf, yaw, np.zeros((0, 2)))
-        span = self.params.turn_search_deg
-        steps = np.linspace(-span, span, 2 * self.params.turn_search_steps + 1) if span > 0 else [0.0]
-        for d in steps:
-            y = yaw + math.radians(float(d))
-            pb = Rigid2D(0.0, 0.0, y).apply(self.vb.pocc_pts)
-            peak = float(field.correlate(pb)[0].max()) if span > 0 else 0.0
-            if peak > best[0]:
-                best = (peak, y, pb)
-        return best[1], best[2]
+    def _turn_step(self, field: WallField, yaw: float, want: tuple[bool, bool]) -> list[_Turn | None]:
+        """(peak, yaw, correlation, raster origin) of ``yaw`` and ``yaw + pi`` where wanted."""
+        pb = Rigid2D(0.0, 0.0, yaw).apply(self.vb.pocc_pts)
+        return [None if got is None else (float(got[0].max()), yaw + k * math.pi, *got)
+                for k, got in enumerate(field.correlate_twins(pb, want))]
+
+    def _best_turns(self, field: WallField, yaw: float, centre: list[_Turn | None],
+                    climb: tuple[bool, bool]) -> list[_Turn]:
+        """For ``yaw`` and ``yaw + pi``: the rotation within ``turn_search_deg`` whose wall
+        correlation peaks highest, from their correlations at ``yaw`` (``centre``).
+
+        Each turn that may ``climb`` goes through the steps outwards from 0 on both
+        sides and leaves a side once its peak stops rising; the two turns share each
+        step's DFT.
+        """
+        n = self.params.turn_search_steps if self.params.turn_search_deg > 0 else 0
+        delta = math.radians(self.params.turn_search_deg) / max(n, 1)
+        best = list(centre)
+        for side in (1, -1):
+            last = [c if ok else None for c, ok in zip(centre, climb, strict=True)]
+            i = 0
+            while i + side in range(-n, n + 1):
+                i += side
+                want = (last[0] is not None, last[1] is not None)
+                if not any(want):
+                    break
+                for k, got in enumerate(self._turn_step(field, yaw + i * delta, want)):
+                    if got is None:
+                        continue
+                    prev, top = last[k], best[k]
+                    assert prev is not None and top is not None
+                    # A turn climbs on while its peak rises.
+                    last[k] = got if got[0] > prev[0] else None
+                    if got[0] > top[0]:
+                        best[k] = got
+        return [b for b in best if b is not None]
 
     # -- 5: ranking, refinement ------------------------------------------------
     def rank(self, poses: FloatArray, options: MergeOptions) -> FloatArray:
@@ -272,13 +323,14 @@ class HoughMerger(LocalMerger):
             laps["t_" + name] = time.perf_counter() - start - sum(laps.values())
 
         p = self.params
-        for label, g in (("a", a), ("b", b)):
-            n_occ = int(np.count_nonzero(g.states() == OCCUPIED))
+        states = (a.states(), b.states())
+        for label, s in zip("ab", states, strict=True):
+            n_occ = int(np.count_nonzero(s == OCCUPIED))
             if n_occ < max(1, p.min_occupied):
                 why = "no occupied cells" if n_occ == 0 else \
                     f"too few occupied cells ({n_occ} < {p.min_occupied})"
                 return MergeResult((), f"map {label} has {why}", self.name)
-        search = _Search(a, b, p)
+        search = _Search(a, b, p, states)
         lap("prepare")
         hs_a, hs_b = search.spectra()
         stats = {"line_structure_a": line_structure(hs_a), "line_structure_b": line_structure(hs_b),
@@ -290,8 +342,7 @@ class HoughMerger(LocalMerger):
                                        f"(Hough line structure {ls:.2f} < {p.min_line_structure})",
                                    self.name, stats)
         rots = rotation_candidates(hs_a, hs_b, peaks=p.rotation_peaks, ratio=p.rotation_peak_ratio)
-        yaws = [y + math.radians(d) for r, _ in rots for y in (r, r + math.pi)
-                for d in p.yaw_offsets_deg]
+        yaws = [r + math.radians(d) for r, _ in rots for d in p.yaw_offsets_deg]
         lap("spectra")
         raw = search.raw_candidates(hs_a, yaws)
         if len(raw) == 0:
@@ -306,7 +357,7 @@ class HoughMerger(LocalMerger):
         lap("refine")
         cands = self._score(a, b, refined, options, search, start)
         lap("evalim")
-        stats.update(laps, rotations=float(len(yaws)), raw_candidates=float(len(raw)),
+        stats.update(laps, rotations=float(2 * len(yaws)), raw_candidates=float(len(raw)),
                      evaluated=float(len(cands)), t_total=time.perf_counter() - start)
         return MergeResult(tuple(cands), "", self.name, stats)
 
@@ -334,18 +385,22 @@ class HoughMerger(LocalMerger):
         best = cand
         steps = np.array([[search.res, 0, 0], [-search.res, 0, 0], [0, search.res, 0],
                           [0, -search.res, 0], [0, 0, math.radians(0.25)], [0, 0, -math.radians(0.25)]])
+        back = -1  # the step undoing the last move: it leads back to a pose scored lower
         for _ in range(self.params.evalim_polish_rounds):
             t = best.transform
             pose = np.array([[t.x, t.y, t.yaw]])
             moved = rotate_about(pose, steps[None], search.centroid_b)[0]
-            improved = False
-            for x, y, yaw in moved:
+            improved = -1
+            for i, (x, y, yaw) in enumerate(moved):
+                if i == back:
+                    continue
                 tr = Rigid2D(x, y, yaw)
                 r = ev.evaluate(tr)
                 if r.score > best.score:
-                    best, improved = Candidate.scored(tr, r, self.name), True
-            if not improved:
+                    best, improved = Candidate.scored(tr, r, self.name), i
+            if improved < 0:
                 break
+            back = improved ^ 1  # steps come in +/- pairs: 0/1, 2/3, 4/5
         return best
 
 

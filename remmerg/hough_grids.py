@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
-from .transform import Rigid2D, wrap_angle
+from .transform import Rigid2D
 
 FloatArray = NDArray[np.float64]
 
@@ -27,8 +27,11 @@ def pool_any(mask: NDArray[np.bool_], f: int) -> NDArray[np.bool_]:
     if f == 1:
         return mask
     r, c = mask.shape
-    m = np.pad(mask, ((0, -r % f), (0, -c % f))).astype(np.float32)
-    # The mean of a block (INTER_AREA on exact blocks) is > 0 iff any cell is set.
+    # The mean of a block (INTER_AREA on exact blocks) is > 0 iff any cell is set; in
+    # uint8 with set cells at 255 a single one still rounds to >= 1 while f*f <= 510.
+    u8 = f * f <= 510
+    m = cv2.copyMakeBorder(mask.view(np.uint8) * np.uint8(255) if u8 else mask.astype(np.float32),
+                           0, -r % f, 0, -c % f, cv2.BORDER_CONSTANT, value=0)
     small = cv2.resize(m, (m.shape[1] // f, m.shape[0] // f), interpolation=cv2.INTER_AREA)
     return np.asarray(small > 0)
 
@@ -40,61 +43,120 @@ def subsample(points: FloatArray, n: int) -> FloatArray:
     return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
 
 
+#: The absent third matrix of ``cv2.gemm`` (its weight is 0).
+_NO_MAT = np.empty((0, 0), np.float32)
+
+
 class CellTable:
     """A per-cell value table of a lattice, summed at many posed point sets at once."""
 
     def __init__(self, values: NDArray, lat: Lattice) -> None:
         # A one-cell zero border: out-of-range points are clipped onto it.
-        self.flat = np.pad(values.astype(np.float32), 1).ravel()
+        self.flat: NDArray[np.float32] | NDArray[np.uint8] = np.pad(values.astype(np.float32), 1).ravel()
         self.rows, self.cols = values.shape
         inv = lat.origin.inverse().matrix()
         self.w2p = inv[:2] / lat.resolution
+        #: Values are ``lut[flat]`` when set (small codes, not floats, in a large table).
+        self.lut: NDArray[np.float32] | None = None
 
-    def sums(self, pts: FloatArray, poses: FloatArray, chunk: int = 64) -> FloatArray:
+    @classmethod
+    def from_codes(cls, padded: NDArray[np.uint8], lut: NDArray[np.float32], lat: Lattice) -> CellTable:
+        """The table of ``lat`` whose values are ``lut[code]``, from codes with a border of
+        code 0 already around them (``lut[0]`` must be 0)."""
+        t = cls.__new__(cls)
+        t.flat = np.ascontiguousarray(padded).ravel()
+        t.lut = np.asarray(lut, np.float32)
+        t.rows, t.cols = padded.shape[0] - 2, padded.shape[1] - 2
+        t.w2p = lat.origin.inverse().matrix()[:2] / lat.resolution
+        return t
+
+    def values(self) -> NDArray[np.float32]:
+        """The table with its zero border, flattened."""
+        if self.lut is None:
+            return np.asarray(self.flat, np.float32)
+        return np.take(self.lut, self.flat.view(np.uint8))
+
+    def sums(self, pts: FloatArray, poses: FloatArray, chunk: int = 128) -> FloatArray:
         """For each pose (x, y, yaw), the sum of the table at the posed points (M, 2)."""
         out = np.zeros(len(poses))
-        px = pts[:, 0].astype(np.float32)[None]
-        py = pts[:, 1].astype(np.float32)[None]
+        if len(pts) == 0 or len(poses) == 0:
+            return out
+        f32 = np.float32
+        # Homogeneous points (3, M): every pose's pixel coordinates are one product.
+        hom = np.vstack([pts.T.astype(f32), np.ones((1, len(pts)), f32)])
         a, off = self.w2p[:, :2], self.w2p[:, 2]
+        stride = self.cols + 2
         for i in range(0, len(poses), chunk):
             p = poses[i:i + chunk]
             c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-            # pixel = A (R q + t) + off, folded into one affine map per pose.
-            m00, m01 = a[0, 0] * c + a[0, 1] * s, -a[0, 0] * s + a[0, 1] * c
-            m10, m11 = a[1, 0] * c + a[1, 1] * s, -a[1, 0] * s + a[1, 1] * c
-            ox = a[0, 0] * p[:, 0] + a[0, 1] * p[:, 1] + off[0]
-            oy = a[1, 0] * p[:, 0] + a[1, 1] * p[:, 1] + off[1]
-            f32 = np.float32
-            x = px * m00[:, None].astype(f32) + py * m01[:, None].astype(f32) + ox[:, None].astype(f32)
-            y = px * m10[:, None].astype(f32) + py * m11[:, None].astype(f32) + oy[:, None].astype(f32)
-            col = np.clip(np.floor(x), -1, self.cols).astype(np.int32) + 1
-            row = np.clip(np.floor(y), -1, self.rows).astype(np.int32) + 1
-            out[i:i + chunk] = self.flat[row * (self.cols + 2) + col].sum(axis=1)
+            # pixel = A (R q + t) + off, one affine map per pose (+ 1 for the table's border):
+            # rows 2k and 2k + 1 of m give pose k's column and row.
+            m = np.empty((2 * len(p), 3), f32)
+            m[0::2, 0] = a[0, 0] * c + a[0, 1] * s
+            m[0::2, 1] = -a[0, 0] * s + a[0, 1] * c
+            m[0::2, 2] = a[0, 0] * p[:, 0] + a[0, 1] * p[:, 1] + (off[0] + 1)
+            m[1::2, 0] = a[1, 0] * c + a[1, 1] * s
+            m[1::2, 1] = -a[1, 0] * s + a[1, 1] * c
+            m[1::2, 2] = a[1, 0] * p[:, 0] + a[1, 1] * p[:, 1] + (off[1] + 1)
+            # OpenCV's product, not numpy's: BLAS would take every core for it.
+            xy = np.asarray(cv2.gemm(m, hom, 1.0, _NO_MAT, 0.0), np.float32)
+            col = self._index(xy[0::2], self.cols + 1)
+            row = self._index(xy[1::2], self.rows + 1)
+            row *= stride
+            row += col
+            got = np.take(self.flat, row)
+            out[i:i + chunk] = (got if self.lut is None else np.take(self.lut, got.view(np.uint8))).sum(axis=1)
         return out
+
+    @staticmethod
+    def _index(v: NDArray[np.float32], top: int) -> NDArray[np.int32]:
+        """floor(v) clipped to [0, top]: truncation is floor for v >= 0, and any v < 0 clips to 0."""
+        i = v.astype(np.int32)
+        return np.clip(i, 0, top, out=i)
 
 
 @dataclass
 class MapView:
-    """One map on the working resolution: full-resolution and pooled masks and points."""
+    """One map on the working resolution: full-resolution and pooled masks and points.
+
+    Full-resolution occupied cells are kept as indices (a large map has many):
+    :meth:`occ_sample` and :attr:`occ_centroid` give the points the search needs.
+    """
 
     lat: Lattice
     plat: Lattice
     occ: NDArray[np.bool_]
     pocc: NDArray[np.bool_]
     pfree: NDArray[np.bool_]
-    occ_pts: FloatArray = field(init=False)
+    occ_count: int = field(init=False)
+    occ_centroid: FloatArray = field(init=False)
     pocc_pts: FloatArray = field(init=False)
     pfree_pts: FloatArray = field(init=False)
 
     def __post_init__(self) -> None:
-        self.occ_pts = self.lat.cell_to_world(*np.nonzero(self.occ)).reshape(-1, 2)
+        self._occ_flat = np.flatnonzero(self.occ)
+        self.occ_count = len(self._occ_flat)
+        rows, cols = np.divmod(self._occ_flat, self.occ.shape[1])
+        # cell_to_world is affine: the centroid of the points is the point of the mean cell.
+        self.occ_centroid = (self.lat.cell_to_world(rows.mean(), cols.mean()) if self.occ_count
+                             else np.zeros(2))
         self.pocc_pts = self.plat.cell_to_world(*np.nonzero(self.pocc)).reshape(-1, 2)
         self.pfree_pts = self.plat.cell_to_world(*np.nonzero(self.pfree)).reshape(-1, 2)
 
+    def occ_sample(self, n: int) -> FloatArray:
+        """At most ``n`` occupied full-resolution cells as points, evenly strided (as :func:`subsample`)."""
+        flat = self._occ_flat
+        if len(flat) > n:
+            flat = flat[np.linspace(0, len(flat) - 1, n).astype(np.int64)]
+        rows, cols = np.divmod(flat, self.occ.shape[1])
+        return self.lat.cell_to_world(rows, cols).reshape(-1, 2)
 
-def on_resolution(grid: OccupancyGrid, res: float) -> tuple[NDArray[np.int8], Lattice]:
-    """The grid's states resampled (nearest cell) to the finer resolution ``res``."""
-    states = grid.states()
+
+def on_resolution(grid: OccupancyGrid, res: float, states: NDArray[np.int8] | None = None
+                  ) -> tuple[NDArray[np.int8], Lattice]:
+    """The grid's states (or ``states``, its states given) resampled (nearest cell) to the finer ``res``."""
+    if states is None:
+        states = grid.states()
     if grid.resolution <= res * (1 + 1e-9):
         return states, grid.lattice
     k = grid.resolution / res
@@ -102,8 +164,9 @@ def on_resolution(grid: OccupancyGrid, res: float) -> tuple[NDArray[np.int8], La
     return warp_array(states, grid.lattice, lat, Rigid2D.identity(), fill=UNKNOWN), lat
 
 
-def map_view(grid: OccupancyGrid, res: float, f: int) -> MapView:
-    states, lat = on_resolution(grid, res)
+def map_view(grid: OccupancyGrid, res: float, f: int, states: NDArray[np.int8] | None = None) -> MapView:
+    """The :class:`MapView` of ``grid`` on resolution ``res``, pooled by ``f`` (``states``: its states, if known)."""
+    states, lat = on_resolution(grid, res, states)
     occ = states == OCCUPIED
     pocc = pool_any(occ, f)
     pfree = pool_any(states == FREE, f) & ~pocc
@@ -145,15 +208,41 @@ class WallField:
 
     def correlate(self, pb: FloatArray) -> tuple[NDArray[np.float32], FloatArray]:
         """Correlation of points ``pb`` (b rotated) with a's field, and pb's raster origin."""
-        lo_b = pb.min(axis=0)
-        img = self._raster(pb, lo_b).astype(np.float32)
-        corr = cv2.idft(cv2.mulSpectrums(self.dft, cv2.dft(img), 0, conjB=True),
-                        flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
-        return np.asarray(corr, np.float32), lo_b
+        first, _ = self.correlate_twins(pb, (True, False))
+        assert first is not None
+        return first
+
+    def correlate_twins(self, pb: FloatArray, want: tuple[bool, bool] = (True, True)) -> tuple[
+            tuple[NDArray[np.float32], FloatArray] | None, tuple[NDArray[np.float32], FloatArray] | None]:
+        """Correlations with a's field of ``pb`` and of its half-turn twin ``-pb``.
+
+        Each comes with its raster origin (None where ``want`` says so). The twin's
+        raster is pb's raster flipped about its extent ``J`` (cells), whose DFT is a
+        phase-shifted conjugate of pb's: its correlation is the convolution with
+        pb's raster, rolled by ``J``, so both turns cost one forward DFT.
+        """
+        lo_b = pb.min(axis=0) if len(pb) else np.zeros(2)
+        spec = cv2.dft(self._raster(pb, lo_b).astype(np.float32))
+        flags = cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE
+        first = twin = None
+        if want[0]:
+            corr = cv2.idft(cv2.mulSpectrums(self.dft, spec, 0, conjB=True), flags=flags)
+            first = (np.asarray(corr, np.float32), lo_b)
+        if want[1]:
+            # floor((-p - lo')/cell) = J - floor((p - lo)/cell) for lo' = -(lo + (J + 1) cell).
+            jx, jy = (np.floor((pb.max(axis=0) - lo_b) / self.cell).astype(np.int64) if len(pb)
+                      else np.zeros(2, np.int64))
+            conv = cv2.idft(cv2.mulSpectrums(self.dft, spec, 0, conjB=False), flags=flags)
+            corr_t = np.roll(np.asarray(conv, np.float32), (-int(jy), -int(jx)), axis=(0, 1))
+            twin = (corr_t, -(lo_b + (np.array([jx, jy], np.float64) + 1) * self.cell))
+        return first, twin
 
     def offsets(self, pb: FloatArray, peaks: int) -> FloatArray:
         """Translations (k, 2) placing points ``pb`` on a's walls, best first."""
-        corr, lo_b = self.correlate(pb)
+        return self.peak_offsets(*self.correlate(pb), peaks)
+
+    def peak_offsets(self, corr: NDArray[np.float32], lo_b: FloatArray, peaks: int) -> FloatArray:
+        """Translations (k, 2) at the ``peaks`` best local maxima of a correlation."""
         local_max = corr >= cv2.dilate(corr, np.ones((5, 5), np.uint8))
         cand = np.flatnonzero(local_max & (corr > 0))
         top = cand[np.argsort(-corr.ravel()[cand], kind="stable")[:peaks]]
@@ -164,10 +253,39 @@ class WallField:
         return (self.lo - lo_b) + np.stack([c, r], axis=1) * self.cell
 
 
+def _rings() -> tuple[NDArray[np.uint8], ...]:
+    """Nested kernels of the offsets within chamfer distance 1, 1.4, 2 and 2.1969 (OpenCV's
+    5x5 L2 mask: steps 1, 1.4 and 2.1969); the 5x5 corners (2.8) and beyond are > 2.5."""
+    i, j = np.abs(np.mgrid[-2:3, -2:3])
+    cross = (i + j <= 1)[1:4, 1:4]
+    box = np.ones((3, 3), bool)
+    diamond = i + j <= 2
+    no_corners = i + j <= 3
+    return tuple(k.astype(np.uint8) for k in (cross, box, diamond, no_corners))
+
+
+_RINGS = _rings()
+_RING_DIST = (2.1969, 2.0, 1.4, 1.0, 0.0)
+
+
 def chamfer_table(v: MapView, falloff: float = 2.5) -> CellTable:
-    """1 on a wall cell, falling linearly to 0 at ``falloff`` cells from the nearest."""
-    d = cv2.distanceTransform((~v.occ).view(np.uint8), cv2.DIST_L2, 5)
-    return CellTable(np.maximum(0.0, 1.0 - d / falloff), v.lat)
+    """1 on a wall cell, falling linearly to 0 at ``falloff`` cells from the nearest
+    (OpenCV's 5x5 L2 distance transform)."""
+    if falloff > 2.5:
+        d = cv2.distanceTransform((~v.occ).view(np.uint8), cv2.DIST_L2, 5)
+        return CellTable(np.maximum(0.0, 1.0 - d / falloff), v.lat)
+    # Within 2.5 cells that distance takes 5 values: count the nested dilations that
+    # reach a cell and look its weight up, instead of a full distance transform.
+    walls = np.asarray(cv2.copyMakeBorder(v.occ.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0),
+                       np.uint8)
+    code = walls.copy()
+    for kernel in _RINGS:
+        code += np.asarray(cv2.dilate(walls, kernel), np.uint8)
+    code[0, :] = code[-1, :] = 0
+    code[:, 0] = code[:, -1] = 0
+    dist = np.array([np.inf, *_RING_DIST], np.float32)
+    weight = np.maximum(np.float32(0), np.float32(1) - dist / np.float32(falloff))
+    return CellTable.from_codes(code, weight, v.lat)
 
 
 def invert_poses(poses: FloatArray) -> FloatArray:
@@ -184,12 +302,16 @@ SIM = 4096.0
 def agreement_tables(v: MapView) -> tuple[CellTable, CellTable]:
     """Tables for the other map's occupied and free cells landing on ``v``'s pooled grid."""
     k = np.ones((3, 3), np.uint8)
-    known = v.pocc | v.pfree
-    near_occ = cv2.dilate(v.pocc.view(np.uint8), k).astype(bool)
-    near_free = cv2.dilate(v.pfree.view(np.uint8), k).astype(bool)
-    t_occ = known + SIM * (known & near_occ)
-    t_free = known + SIM * (known & near_free)
-    return CellTable(t_occ.astype(np.float32), v.plat), CellTable(t_free.astype(np.float32), v.plat)
+    known = (v.pocc | v.pfree).view(np.uint8)
+    # Codes 0 (unknown), 1 (known), 2 (known and near the state); values 0, 1, 1 + SIM.
+    lut = np.array([0.0, 1.0, 1.0 + SIM], np.float32)
+    tables = []
+    for mask in (v.pocc, v.pfree):
+        near = np.asarray(cv2.dilate(mask.view(np.uint8), k), np.uint8)
+        code = known + (known & near)
+        padded = np.asarray(cv2.copyMakeBorder(code, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0), np.uint8)
+        tables.append(CellTable.from_codes(padded, lut, v.plat))
+    return tables[0], tables[1]
 
 
 def split_counts(sums: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -218,15 +340,17 @@ def rotate_about(poses: FloatArray, moves: FloatArray, centroid_b: FloatArray) -
 
 
 def dedup_poses(poses: FloatArray, order: NDArray[np.int64], dist: float, angle: float,
-           limit: int) -> FloatArray:
+                limit: int) -> FloatArray:
     """Up to ``limit`` poses in ``order``, skipping any within dist/angle of a kept one."""
-    kept: list[NDArray[np.float64]] = []
+    kept = np.zeros((0, 3))
     for i in order:
         p = poses[i]
-        if any(np.hypot(*(p[:2] - q[:2])) <= dist and abs(wrap_angle(p[2] - q[2])) <= angle
-               for q in kept):
-            continue
-        kept.append(p)
+        if len(kept):
+            near = np.hypot(kept[:, 0] - p[0], kept[:, 1] - p[1]) <= dist
+            turn = np.abs((p[2] - kept[:, 2] + math.pi) % (2 * math.pi) - math.pi) <= angle
+            if (near & turn).any():
+                continue
+        kept = np.vstack([kept, p[None]])
         if len(kept) >= limit:
             break
-    return np.array(kept, np.float64).reshape(-1, 3)
+    return kept
