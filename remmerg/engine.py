@@ -44,7 +44,8 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from .acceptance import Verdict, best_rival, guard, judge
+from .acceptance import Verdict, judge
+from .components import attempt_component, next_component, tiebreak
 from .engine_params import EngineParams, merge_count
 from .errors import WireFormatError
 from .evalim import EvalResult, PairEvaluator
@@ -67,10 +68,6 @@ __all__ = ["Engine", "EngineParams", "Event", "STATE_SCHEMA", "merge_count"]
 
 #: Schema number of :meth:`Engine.to_state`; loading refuses any other.
 STATE_SCHEMA = 1
-
-
-def _tiebreak(*parts: object) -> int:
-    return int(hashlib.sha1("|".join(map(str, parts)).encode()).hexdigest()[:12], 16)
 
 
 class Engine:
@@ -311,27 +308,13 @@ class Engine:
                 sig = self._signature(*sorted((a, b)))
                 if self.history.unchanged(a, b, sig):
                     continue
-                key = (self.history.count(a, b), _tiebreak(self.params.seed, self.iteration, a, b))
+                key = (self.history.count(a, b), tiebreak(self.params.seed, self.iteration, a, b))
                 if best is None or key < best[0]:
                     best = (key, a, b, sig)
         return None if best is None else best[1:]
 
     def _next_component(self) -> tuple[str, str, str, str] | None:
-        top = self._top()
-        best: tuple[tuple[int, int], str, str, str, str] | None = None
-        for x in top:
-            for y in top:
-                if x == y or self.tree.is_map(y):
-                    continue
-                for sub in self.tree.descendants(y):
-                    sig = self._signature(x, sub, y)
-                    if self.history.unchanged(x, sub, sig):
-                        continue
-                    key = (self.history.count(x, sub),
-                           _tiebreak(self.params.seed, self.iteration, x, sub, y))
-                    if best is None or key < best[0]:
-                        best = (key, x, y, sub, sig)
-        return None if best is None else best[1:]
+        return next_component(self)
 
     def _orient(self, a: str, b: str) -> tuple[str, str]:
         """The larger item is the left one (its frame is the merge's frame)."""
@@ -411,44 +394,7 @@ class Engine:
 
     def _attempt_component(self, x: str, y: str, sub: str, sig: str,
                            emit: Callable[[Event], None]) -> bool:
-        """Merge top-level ``x`` into ``y`` through ``sub``, a part of ``y``."""
-        rejected = self._usable_rejections(sub, x, emit)
-        res = self._propose(sub, x, rejected)
-        self.history.record(x, sub, sig)
-        thr = self.params.threshold_for(self.tree.size(y) + self.tree.size(x))
-        note = f"component merging: {x} against {sub} of {y}"
-        emit(self._event("propose", left=y, right=x, threshold=thr, merger=res.merger,
-                         reason=f"{note}: {len(res.candidates)} candidates"))
-        whole_rejected = self._usable_rejections(y, x, emit)
-        pose = self.tree.poses(y)[sub]
-        placed: list[tuple[Rigid2D, float, int, bool]] = []  # transform, score, overlap, passes
-        evaluator = self._evaluator(y, x) if res.candidates else None
-        tol = self._tolerance(y)
-        local_thr = self.params.threshold_for(self.tree.size(sub) + self.tree.size(x))
-        for c in res.candidates:
-            t = pose @ c.transform
-            if any(t.close_to(o, dist=tol[0], angle=tol[1]) for o in whole_rejected):
-                continue
-            assert evaluator is not None
-            r = evaluator.evaluate(t)
-            # Only a successful local merge with the part is worth placing in the
-            # whole; the others still count as rivals of the chosen placement.
-            placed.append((t, r.score, r.overlap_cells, c.score >= local_thr))
-        eligible = [p for p in placed if p[3]]
-        if not eligible:
-            emit(self._event("fail", left=y, right=x, threshold=thr, merger=res.merger,
-                             reason=f"{note}: {res.reason or 'no new placement passes'}"))
-            return False
-        best = max(eligible, key=lambda p: p[1])
-        rule = self.params.accept_rule(thr)
-        dist, angle = self.params.rival_cells * self._cell(y), math.radians(rule.rival_degrees)
-        rival = best_rival([(p[0], p[1]) for p in placed], best[0], dist=dist, angle=angle)
-        smaller = max(1, min(self.render(y).known_count(), self.render(x).known_count()))
-        more, refusal = guard(best[1], rival, best[2] / smaller, rule) if rule.guarded else ("", "")
-        verdict = Verdict(not refusal and best[1] >= thr, best[1], thr, rival, best[2] / smaller,
-                          refusal, more)
-        return self._decide(y, x, best[0], best[1], thr,
-                            f"{res.merger or self.merger.name}+component", note, emit, verdict)
+        return attempt_component(self, x, y, sub, sig, emit)
 
     def _tolerance(self, item: str) -> tuple[float, float]:
         return self.params.reject_cells * self._cell(item), math.radians(self.params.reject_degrees)
@@ -534,7 +480,7 @@ class Engine:
                 "iteration": self.iteration, "t_lok": self.t_lok,
                 "map_versions": dict(self._versions), "tree": self.tree.to_dict(),
                 "rejected": self.rejected.to_list(), "history": self.history.to_list(),
-                "pending": [e.to_dict() for e in self._pending],
+                "pending": [e.to_dict() for e in self._pending], "judged": dict(self._judged),
                 "log": [e.to_dict() for e in self.log]}
 
     @classmethod
@@ -553,6 +499,7 @@ class Engine:
             eng.rejected = RejectedList.from_list(state["rejected"])
             eng.history = MergeHistory.from_list(state["history"])
             eng._pending = [Event.from_dict(d) for d in state.get("pending", [])]
+            eng._judged = {str(k): int(v) for k, v in dict(state.get("judged", {})).items()}
             eng.log.extend(Event.from_dict(d) for d in state.get("log", []))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise WireFormatError(f"malformed engine state: {exc!r}") from exc

@@ -244,6 +244,11 @@ def test_a_merge_found_ambiguous_on_grown_maps_is_dropped_not_condemned(grow, ke
     engine.update_map("B", window(w, 60, 140, frame_x=6.0), 0)
     engine.iterate()
     assert engine.summary()["largest"] == 2  # accepted on the first look
+    # What was judged on which data survives a save and load.
+    from remmerg.codec.state import pack_state, unpack_state
+
+    again = unpack_state(pack_state(engine), engine.merger)
+    assert again._judged == engine._judged and again._judged
     engine.update_map("B", window(w, 60, 160, frame_x=6.0), 1)  # known cells of both: +6 %
     events = engine.iterate()
     assert (engine.summary()["largest"] == 2) == kept
