@@ -120,11 +120,11 @@ class Launcher:
 
 
 def _robot_args(cfg: DemoConfig, world: str, i: int, zargs: list[str], work: Path) -> list[str]:
-    return ["robot", "--source", "sim", "--robot", f"robot{i}", "--world", world, "--index", str(i),
+    return ["robot", "--source", "sim", "--robot", f"robot{i:02d}", "--world", world, "--index", str(i),
             "--robots", str(cfg.robots), "--seed", str(cfg.seed), "--speed", str(cfg.speed),
             "--rate", "1", "--state-dir", str(work / "state"),
             *([] if cfg.spread is None else ["--spread", str(cfg.spread)]),
-            "--status", str(work / "status" / f"robot{i}.json"), *zargs]
+            "--status", str(work / "status" / f"robot{i:02d}.json"), *zargs]
 
 
 def _start_fleet(cfg: DemoConfig, world: str, work: Path,
@@ -140,7 +140,7 @@ def _start_fleet(cfg: DemoConfig, world: str, work: Path,
                               *base, "--listen", hub, "--connect", seed])
     for i in range(cfg.robots):
         z = [*base, "--listen", seed, "--connect", hub] if i == 0 else join
-        launcher.start(f"robot{i}", _robot_args(cfg, world, i, z, work))
+        launcher.start(f"robot{i:02d}", _robot_args(cfg, world, i, z, work))
     return join, [hub, seed]
 
 

@@ -51,7 +51,7 @@ def test_headless_demo_writes_a_correct_global_map(tmp_path):
     assert r.stdout == ""  # headless: no URL, nothing else on stdout
     tree = json.loads((out / "tree.json").read_text())
     truth = json.loads((out / "truth.json").read_text())
-    assert set(truth["maps"]) == set(tree["maps"]) == {"robot0", "robot1", "robot2"}
+    assert set(truth["maps"]) == set(tree["maps"]) == {"robot00", "robot01", "robot02"}
     assert tree["largest"] >= 2 and tree["version"] > 0
     T = {k: Rigid2D(v["x"], v["y"], v["yaw"]) for k, v in truth["maps"].items()}
     for root in tree["roots"]:
