@@ -305,6 +305,12 @@ def load_glyph_map(path: str | Path) -> GlyphMap:
 class GlyphLocalizer:
     """The robot's pose from glyph fixes fused with odometry, in the robot's map frame.
 
+    The map frame is the odometry frame; the first fix places it in the glyph
+    frame (``map_to_world``). A fix the fuser refuses (too far from odometry)
+    is believed anyway once ``RELOCALIZE_AFTER`` refused fixes in a row agree
+    with each other (the robot was carried, or odometry slipped), and
+    :meth:`relocalize` makes the next fix believed at once (a wheel drop).
+
     Parameters
     ----------
     frames
@@ -319,6 +325,11 @@ class GlyphLocalizer:
         ``time.monotonic``). A fix is taken where the robot was when its frame
         was taken, and carried to now by the odometry since then.
     """
+
+    #: refused fixes in a row, each agreeing with the one before, that are then believed
+    RELOCALIZE_AFTER = 5
+    #: how close (m) a refused fix comes to the previous one, carried by odometry, to agree
+    AGREE_M = 0.1
 
     def __init__(self, frames: FrameSource, glyph_map: GlyphMap, camera: Camera,
                  ceiling_height: float, *, fuser: GlyphOdometryFuser | None = None,
@@ -336,6 +347,9 @@ class GlyphLocalizer:
         self.clock = clock or own
         self._odom = Rigid2D.identity()
         self._history: deque[tuple[float, Rigid2D]] = deque(maxlen=256)   # (time, odometry)
+        self.relocalized = 0
+        self._run = 0                                              # refused fixes that agree
+        self._last_refused: tuple[Rigid2D, Rigid2D] | None = None  # (fix, odometry then)
         self._ended_logged = False
 
     def update(self, odometry: Rigid2D) -> Rigid2D:
@@ -343,15 +357,46 @@ class GlyphLocalizer:
         delta = self._odom.inverse() @ odometry
         self._odom = odometry
         self._history.append((self.clock(), odometry))
-        refused = self.fuser.refused
         fix = self._fix()
         if fix is not None and self.frames.stamp is not None:
             fix = fix @ (self._odometry_at(self.frames.stamp).inverse() @ odometry)
+        refused = self.fuser.refused
         world = self.fuser.update(delta, fix)
-        if fix is not None and self.fuser.refused > refused and \
-                (self.fuser.refused <= 5 or self.fuser.refused % 100 == 0):
-            log.warning("glyph fix #%d refused: %.2f m from the odometry prediction",
-                        self.fuser.refused, self.fuser.pose.distance(fix)[0])
+        if fix is not None and self.fuser.refused > refused:
+            world = self._on_refused(fix, odometry, world)
+        elif fix is not None:
+            self._run, self._last_refused = 0, None
+        return self._in_map_frame(world, odometry)
+
+    def relocalize(self) -> None:
+        """Take the next fix as it is, however far it is: the robot was lifted or carried.
+
+        The map frame keeps its place in the glyph frame, so the robot's pose in
+        the map jumps to where the glyphs say it is.
+        """
+        self.fuser.localized = False
+
+    def _on_refused(self, fix: Rigid2D, odometry: Rigid2D, world: Rigid2D) -> Rigid2D:
+        """Count a refused fix; believe a run of refused fixes that agree with each other."""
+        n = self.fuser.refused
+        if n <= 5 or n % 100 == 0:
+            log.warning("glyph fix #%d refused: %.2f m from the odometry prediction", n,
+                        self.fuser.pose.distance(fix)[0])
+        last = self._last_refused
+        agrees = last is not None and \
+            (last[0] @ (last[1].inverse() @ odometry)).distance(fix)[0] <= self.AGREE_M
+        self._run = self._run + 1 if agrees else 1
+        self._last_refused = (fix, odometry)
+        if self._run < self.RELOCALIZE_AFTER:
+            return world
+        log.warning("%d glyph fixes in a row agree with each other, not with odometry: taking "
+                    "them (was the robot moved by hand?)", self._run)
+        self.relocalized += 1
+        self._run, self._last_refused = 0, None
+        self.relocalize()
+        return self.fuser.update(Rigid2D.identity(), fix)
+
+    def _in_map_frame(self, world: Rigid2D, odometry: Rigid2D) -> Rigid2D:
         if self.map_to_world is None:
             if not self.fuser.localized:
                 return odometry
@@ -398,8 +443,8 @@ class GlyphLocalizer:
         """Counters for the node's status file."""
         f, last, m = self.fuser, self.last_fix, self.map_to_world
         return {"camera": self.frames.name, "frames": self.frames_seen, "fixes": f.fixes,
-                "refused": f.refused, "no_glyph": self.no_glyph, "unreadable": self.frames.unreadable,
-                "localized": f.localized, "pose_source": f.source,
+                "refused": f.refused, "relocalized": self.relocalized, "no_glyph": self.no_glyph, "unreadable": self.frames.unreadable,
+                "localized": m is not None, "pose_source": f.source,
                 "camera_finished": self.frames.finished,
                 "last_fix": None if last is None else {"ids": list(last.ids), "rms_m": last.rms},
                 "map_to_world": None if m is None else m.as_dict()}

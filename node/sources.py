@@ -220,6 +220,8 @@ class RoombaSource(MapSource):
             return False
         bump = None
         # poll() integrated every frame already, so one pose serves the whole batch
+        if self.localizer is not None and any(f.wheel_drop for f in frames):
+            self.localizer.relocalize()   # lifted: believe the glyphs wherever it is put down
         p = self._pose = self.roomba.pose if self.localizer is None else \
             self.localizer.update(self.roomba.pose)
         if self.localizer is not None:

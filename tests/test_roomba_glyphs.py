@@ -241,3 +241,65 @@ def test_a_late_frame_is_applied_where_the_robot_was_when_it_was_taken(frames_di
         assert max(errors[1:]) < 0.01
     else:
         assert min(errors[1:]) > 0.03              # the 5 cm travelled since the frame was taken
+
+
+KIDNAP_AT = 20
+
+
+def carried(truth: list[Rigid2D]) -> list[Rigid2D]:
+    """The path with the robot picked up before step 20 and put down 0.94 m and 17 deg away."""
+    c = truth[KIDNAP_AT]
+    move = Rigid2D(c.x, c.y, 0.0) @ Rigid2D(0.8, -0.5, 0.3) @ Rigid2D(-c.x, -c.y, 0.0)
+    return [p if k < KIDNAP_AT else move @ p for k, p in enumerate(truth)]
+
+
+@pytest.fixture(scope="module")
+def kidnap_dir(frames_dir, tmp_path_factory):
+    d = tmp_path_factory.mktemp("kidnap")
+    for k, pose in enumerate(carried(true_path())):
+        img = cv2.imread(str(frames_dir / f"frame_{k:04d}.png"), cv2.IMREAD_GRAYSCALE) \
+            if k < KIDNAP_AT else render_ceiling_view(pose, GLYPHS, CONFIG.camera(),
+                                                      CONFIG.glyph_ceiling_height_m, supersample=1)
+        cv2.imwrite(str(d / f"frame_{k:04d}.png"), img)
+    return d
+
+
+def test_fixes_that_agree_with_each_other_not_with_odometry_are_believed_after_five(kidnap_dir):
+    truth = carried(true_path())
+    odom = drifting_odometry(true_path())          # odometry never felt the robot being carried
+    want = in_map_frame(truth)
+    clock = Clock()
+    loc = localizer(kidnap_dir, clock)
+    errors = []
+    for k in range(STEPS):
+        clock.t = k / FPS + 1e-6
+        errors.append(loc.update(odom[k]).distance(want[k])[0])
+        if KIDNAP_AT <= k < KIDNAP_AT + GlyphLocalizer.RELOCALIZE_AFTER - 1:
+            assert errors[-1] > 0.5                # refused: the pose follows odometry
+    assert loc.fuser.refused == GlyphLocalizer.RELOCALIZE_AFTER and loc.relocalized == 1
+    assert max(errors[KIDNAP_AT + GlyphLocalizer.RELOCALIZE_AFTER - 1:]) < 0.01
+    assert loc.map_to_world.close_to(truth[0], dist=0.01, angle=0.01)   # the map frame stays put
+
+
+class LiftedRoomba(FakeRoomba):
+    """Reports its wheels dropped at the kidnap step."""
+
+    lifted = False
+
+    def poll(self, timeout: float = 0.05) -> list[SensorFrame]:
+        return [SensorFrame(0x0C if self.lifted else 0, 0, 0, 0, 1 if self.lifted else 2)]
+
+
+def test_a_wheel_drop_makes_the_roomba_source_believe_the_next_fix(kidnap_dir):
+    truth = carried(true_path())
+    odom, want = drifting_odometry(true_path()), in_map_frame(truth)
+    clock = Clock()
+    fake = LiftedRoomba()
+    src = RoombaSource("fake", roomba=fake, localizer=localizer(kidnap_dir, clock), drive=False)
+    for k in range(STEPS):
+        clock.t = k / FPS + 1e-6
+        fake.pose, fake.lifted = odom[k], k == KIDNAP_AT
+        src.advance(0.1)
+        if k >= KIDNAP_AT:
+            assert src.pose.distance(want[k])[0] < 0.01, k
+    assert src.status()["glyphs"]["refused"] == 0
