@@ -131,23 +131,25 @@ class _Paced(FrameSource):
             due = min(due, self.count - 1)
         if due < self._next:
             return None
-        got = self._read(due)
-        if got is None:
+        more, frame = self._read(due)
+        if not more:
             self._end()
             return None
-        self._next = got[0] + 1
+        self._next = due + 1
+        if frame is None:   # an unreadable frame is a dropped one, as a camera drops them
+            return None
         self.frames_read += 1
-        self.stamp = self._t0 + got[0] / self.fps
-        return got[1]
+        self.stamp = self._t0 + due / self.fps
+        return frame
 
     def _end(self) -> None:
         self._ended = True
         log.debug("camera %s: replay ended after %d frames", self.name, self.frames_read)
 
     @abstractmethod
-    def _read(self, index: int) -> tuple[int, Frame] | None:
-        """(index, frame) of frame ``index`` or the first readable one after it
-        (``index`` >= every index asked before); None past the end."""
+    def _read(self, index: int) -> tuple[bool, Frame | None]:
+        """(True, frame ``index``), (True, None) when it cannot be read, (False, None)
+        past the end; ``index`` is larger than every index asked before."""
 
     @property
     def finished(self) -> bool:
@@ -166,15 +168,15 @@ class ImageDirectory(_Paced):
                                   f"({', '.join(IMAGE_SUFFIXES)})")
         self.count = len(self.files)
 
-    def _read(self, index: int) -> tuple[int, Frame] | None:
-        while index < len(self.files):
-            img = cv2.imread(str(self.files[index]), cv2.IMREAD_GRAYSCALE)
-            if img is not None:
-                return index, np.asarray(img, np.uint8)
+    def _read(self, index: int) -> tuple[bool, Frame | None]:
+        if index >= len(self.files):
+            return False, None
+        img = cv2.imread(str(self.files[index]), cv2.IMREAD_GRAYSCALE)
+        if img is None:
             self.unreadable += 1  # a broken file is counted and skipped, not fatal
             log.warning("camera %s: cannot read image %s, skipped", self.name, self.files[index].name)
-            index += 1
-        return None
+            return True, None
+        return True, np.asarray(img, np.uint8)
 
 
 class VideoFile(_Paced):
@@ -191,14 +193,14 @@ class VideoFile(_Paced):
         self.cap = cap
         self._pos = 0   # index of the frame the next grab() returns
 
-    def _read(self, index: int) -> tuple[int, Frame] | None:
+    def _read(self, index: int) -> tuple[bool, Frame | None]:
         while self._pos < index:    # frames that fell due unasked: decode-free skip
             if not self.cap.grab():
-                return None
+                return False, None
             self._pos += 1
         ok, frame = self.cap.read()
         self._pos += 1
-        return (index, np.asarray(frame, np.uint8)) if ok and frame is not None else None
+        return (True, np.asarray(frame, np.uint8)) if ok and frame is not None else (False, None)
 
     def close(self) -> None:
         self.cap.release()

@@ -6,6 +6,7 @@ import json
 import math
 import re
 import threading
+import time
 
 import cv2
 import numpy as np
@@ -44,12 +45,15 @@ def test_an_image_directory_replays_in_name_order_at_its_frame_rate(tmp_path):
     assert [p.name for p in src.files] == [f"f{k:03d}.png" for k in range(5)]
     first = src.latest()
     assert first is not None and first.shape == (24, 32) and first[0, 0] == 10
+    assert src.stamp == clock.t                      # replayed frames are stamped when due
     assert src.latest() is None                      # frame 1 not due yet
     clock.t += 0.1
     assert src.latest()[0, 0] == 20
-    clock.t += 0.1                                   # frame 2 is broken: frame 3 instead
-    assert src.latest()[0, 0] == 40 and src.unreadable == 1
-    clock.t += 0.35                                  # frames 4 (and 5, absent) fell due
+    clock.t += 0.1                                   # frame 2 is broken: dropped
+    assert src.latest() is None and src.unreadable == 1 and not src.finished
+    clock.t += 0.1
+    assert src.latest()[0, 0] == 40 and src.stamp == pytest.approx(100.3)
+    clock.t += 0.25                                  # frames 4 (and 5, absent) fell due
     assert src.latest()[0, 0] == 50 and not src.finished
     clock.t += 0.1
     assert src.latest() is None and src.finished and src.frames_read == 4
@@ -135,6 +139,7 @@ def test_a_device_keeps_only_the_newest_frame_and_stops_when_it_dies(monkeypatch
     assert src.finished
     f = src.latest()
     assert f is not None and f[0, 0] == 5            # frames 1-4 were overwritten
+    assert src.stamp is not None and src.stamp <= time.monotonic()
     assert src.latest() is None
     src.close()
     assert fake.released
