@@ -59,20 +59,20 @@ def hough_spectrum(points: FloatArray, resolution: float, theta_bins: int = 360,
     radius = int(np.ceil(np.abs(p).sum(axis=1).max())) + 1
     n_rho = 2 * radius + 1
     ht = np.zeros(n_rho * theta_bins, np.int64)
-    # Homogeneous points times (cos, sin, radius + 0.5): rho + radius + 0.5 is positive,
+    # (cos, sin, radius + 0.5) times homogeneous points: rho + radius + 0.5 is positive,
     # so the int cast rounds to the nearest bin.
-    proj = np.stack([np.cos(theta), np.sin(theta), np.full(theta_bins, radius + 0.5)]).astype(np.float32)
-    cols = np.arange(theta_bins, dtype=np.int32)
-    hom = np.hstack([p, np.ones((len(p), 1))]).astype(np.float32)
-    # Chunks of points bound the memory of the (N, theta) index array.
+    proj = np.stack([np.cos(theta), np.sin(theta), np.full(theta_bins, radius + 0.5)], axis=1).astype(np.float32)
+    # Votes are counted theta-major: one theta's votes land in one short run of bins.
+    base = (np.arange(theta_bins, dtype=np.int32) * n_rho)[:, None]
+    hom = np.vstack([p.T, np.ones((1, len(p)))]).astype(np.float32)
+    # Chunks of points bound the memory of the (theta, N) index array.
     chunk = max(1, 2_000_000 // theta_bins)
     for i in range(0, len(p), chunk):
         # OpenCV's product, not numpy's: BLAS would take every core for this thin one.
-        rho = np.asarray(cv2.gemm(hom[i:i + chunk], proj, 1.0, _NO_MAT, 0.0), np.float32).astype(np.int32)
-        rho *= theta_bins
-        rho += cols
+        rho = np.asarray(cv2.gemm(proj, hom[:, i:i + chunk], 1.0, _NO_MAT, 0.0), np.float32).astype(np.int32)
+        rho += base
         ht += np.bincount(rho.ravel(), minlength=n_rho * theta_bins)
-    h = ht.reshape(n_rho, theta_bins).astype(np.float32)
+    h = np.ascontiguousarray(ht.reshape(theta_bins, n_rho).T).astype(np.float32)
     if highpass >= 3:
         smooth = cv2.blur(h, (1, highpass), borderType=cv2.BORDER_CONSTANT)
         hs = (np.maximum(h - smooth, 0.0).astype(np.float64) ** 2).sum(axis=0)
