@@ -51,7 +51,13 @@ from .hough_grids import (
     split_counts,
     subsample,
 )
-from .hough_spectra import hough_spectrum, line_structure, projection_offsets, rotation_candidates
+from .hough_spectra import (
+    Projection,
+    hough_spectrum,
+    line_structure,
+    projection_offsets,
+    rotation_candidates,
+)
 from .merger import Candidate, LocalMerger, MergeOptions, MergeResult, register_merger
 from .transform import Rigid2D
 
@@ -180,8 +186,9 @@ class _Search:
         u = np.array([math.cos(phi), math.sin(phi)])
         v = np.array([-u[1], u[0]])
         pa = self.va.pocc_pts
-        pa_u, pa_v = pa @ u, pa @ v
         hp = max(1, round(p.highpass_m / self.sres)) | 1
+        proj_u = Projection(pa @ u, self.sres, highpass=hp)
+        proj_v = Projection(pa @ v, self.sres, highpass=hp)
         field = WallField(self.va, self.vb.pocc_pts, p.correlation_cells)
         out = []
         centres = [self._turn_step(field, yaw0, (True, True)) for yaw0 in rotations]
@@ -190,8 +197,8 @@ class _Search:
             climb = tuple(c is not None and c[0] >= p.turn_search_ratio * top for c in centre)
             for _, yaw, corr, lo_b in self._best_turns(field, yaw0, centre, climb):  # type: ignore[arg-type]
                 pb = Rigid2D(0.0, 0.0, yaw).apply(self.vb.pocc_pts)
-                tu = projection_offsets(pa_u, pb @ u, self.sres, peaks=p.translation_peaks, highpass=hp)
-                tv = projection_offsets(pa_v, pb @ v, self.sres, peaks=p.translation_peaks, highpass=hp)
+                tu = proj_u.offsets(pb @ u, peaks=p.translation_peaks)
+                tv = proj_v.offsets(pb @ v, peaks=p.translation_peaks)
                 for du in tu:
                     for dv in tv:
                         t = du * u + dv * v

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["hough_spectrum", "line_structure", "rotation_candidates", "projection_offsets"]
+__all__ = ["Projection", "hough_spectrum", "line_structure", "rotation_candidates", "projection_offsets"]
 
 FloatArray = NDArray[np.float64]
 
@@ -166,6 +166,46 @@ def _highpass(h: FloatArray, width: int) -> FloatArray:
     return np.maximum(h - smooth, 0.0)
 
 
+class Projection:
+    """Map a's projection on one axis, correlated with many projections of b.
+
+    a's histogram (high-passed) and its DFT at each size used are computed once;
+    :meth:`offsets` is :func:`projection_offsets` against it.
+    """
+
+    def __init__(self, sa: FloatArray, resolution: float, *, highpass: int = 0) -> None:
+        self.resolution = resolution
+        self.highpass = highpass
+        self.a0 = float(sa.min()) if len(sa) else 0.0
+        self.ha = (_highpass(np.bincount(((sa - self.a0) / resolution).astype(np.int64)).astype(np.float64),
+                             highpass) if len(sa) else np.zeros(0))
+        self._spectra: dict[int, NDArray[np.complex128]] = {}
+
+    def offsets(self, sb: FloatArray, *, peaks: int = 6) -> list[float]:
+        """Offsets ``t`` (metres) so that projections ``sb + t`` best match a's, best first."""
+        if len(self.ha) == 0 or len(sb) == 0:
+            return []
+        b0 = float(sb.min())
+        hb = _highpass(np.bincount(((sb - b0) / self.resolution).astype(np.int64)).astype(np.float64),
+                       self.highpass)
+        la, lb = len(self.ha), len(hb)
+        n = cv2.getOptimalDFTSize(la + lb)
+        spec_a = self._spectra.get(n)
+        if spec_a is None:
+            spec_a = self._spectra[n] = np.fft.rfft(self.ha, n)
+        cc = np.fft.irfft(spec_a * np.conj(np.fft.rfft(hb, n)), n)
+        # Lag k (a index - b index) lives at cc[k mod n]; lay lags out in order.
+        lags = np.arange(-(lb - 1), la)
+        vals = cc[lags % n]
+        out = []
+        for i in _peaks(vals, peaks, circular=False, radius=2):
+            if vals[i] <= 0:
+                break
+            k = lags[i] + _parabolic(vals, int(i), circular=False)
+            out.append(self.a0 - b0 + k * self.resolution)
+        return out
+
+
 def projection_offsets(sa: FloatArray, sb: FloatArray, resolution: float, *, peaks: int = 6,
                        highpass: int = 0) -> list[float]:
     """Offsets ``t`` (metres) so that projections ``sb + t`` best match ``sa``.
@@ -174,22 +214,4 @@ def projection_offsets(sa: FloatArray, sb: FloatArray, resolution: float, *, pea
     (bins of ``resolution``) are cross-correlated and the ``peaks`` best local
     maxima returned, best first.
     """
-    if len(sa) == 0 or len(sb) == 0:
-        return []
-    a0, b0 = float(sa.min()), float(sb.min())
-    ha = np.bincount(((sa - a0) / resolution).astype(np.int64)).astype(np.float64)
-    hb = np.bincount(((sb - b0) / resolution).astype(np.int64)).astype(np.float64)
-    ha, hb = _highpass(ha, highpass), _highpass(hb, highpass)
-    la, lb = len(ha), len(hb)
-    n = cv2.getOptimalDFTSize(la + lb)
-    cc = np.fft.irfft(np.fft.rfft(ha, n) * np.conj(np.fft.rfft(hb, n)), n)
-    # Lag k (a index - b index) lives at cc[k mod n]; lay lags out in order.
-    lags = np.arange(-(lb - 1), la)
-    vals = cc[lags % n]
-    out = []
-    for i in _peaks(vals, peaks, circular=False, radius=2):
-        if vals[i] <= 0:
-            break
-        k = lags[i] + _parabolic(vals, int(i), circular=False)
-        out.append(a0 - b0 + k * resolution)
-    return out
+    return Projection(sa, resolution, highpass=highpass).offsets(sb, peaks=peaks)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_grid
-from remmerg.hough import HoughMerger, HoughParams, _Search
+from remmerg.hough import HoughMerger, HoughParams, _Search, projection_offsets
 from remmerg.hough_grids import (
     SIM,
     CellTable,
@@ -19,6 +19,7 @@ from remmerg.hough_grids import (
     chamfer_table,
     split_counts,
 )
+from remmerg.hough_spectra import Projection
 from remmerg.transform import Rigid2D
 
 
@@ -196,3 +197,14 @@ def test_agreement_tables_pack_known_and_agreeing_counts():
         pts = lat.cell_to_world(*np.nonzero(np.ones_like(occ))).reshape(-1, 2)
         agree, seen = split_counts(table.sums(pts, np.zeros((1, 3))))
         assert seen[0] == known.sum() and agree[0] == (known & near).sum()
+
+
+def test_a_reused_projection_gives_the_offsets_of_fresh_ones():
+    rng = np.random.default_rng(17)
+    sa = np.concatenate([rng.normal(2.0, 0.02, 300), rng.normal(5.5, 0.02, 200), rng.uniform(0, 8, 300)])
+    ref = Projection(sa, 0.05, highpass=21)
+    for shift, span in ((1.3, 4.0), (-0.7, 6.5), (2.2, 2.5), (1.3, 4.0)):
+        sb = np.concatenate([rng.normal(2.0 - shift, 0.02, 200), rng.uniform(-shift, span - shift, 200)])
+        got = ref.offsets(sb, peaks=4)
+        assert got == projection_offsets(sa, sb, 0.05, peaks=4, highpass=21)
+        assert min(abs(t - shift) for t in got) <= 0.05
