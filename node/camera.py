@@ -131,23 +131,25 @@ class _Paced(FrameSource):
             due = min(due, self.count - 1)
         if due < self._next:
             return None
-        got = self._read(due)
-        if got is None:
+        more, frame = self._read(due)
+        if not more:
             self._end()
             return None
-        self._next = got[0] + 1
+        self._next = due + 1
+        if frame is None:   # an unreadable frame is a dropped one, as a camera drops them
+            return None
         self.frames_read += 1
-        self.stamp = self._t0 + got[0] / self.fps
-        return got[1]
+        self.stamp = self._t0 + due / self.fps
+        return frame
 
     def _end(self) -> None:
         self._ended = True
         log.debug("camera %s: replay ended after %d frames", self.name, self.frames_read)
 
     @abstractmethod
-    def _read(self, index: int) -> tuple[int, Frame] | None:
-        """(index, frame) of frame ``index`` or the first readable one after it
-        (``index`` >= every index asked before); None past the end."""
+    def _read(self, index: int) -> tuple[bool, Frame | None]:
+        """(True, frame ``index``), (True, None) when it cannot be read, (False, None)
+        past the end; ``index`` is larger than every index asked before."""
 
     @property
     def finished(self) -> bool:
@@ -166,15 +168,15 @@ class ImageDirectory(_Paced):
                                   f"({', '.join(IMAGE_SUFFIXES)})")
         self.count = len(self.files)
 
-    def _read(self, index: int) -> tuple[int, Frame] | None:
-        while index < len(self.files):
-            img = cv2.imread(str(self.files[index]), cv2.IMREAD_GRAYSCALE)
-            if img is not None:
-                return index, np.asarray(img, np.uint8)
+    def _read(self, index: int) -> tuple[bool, Frame | None]:
+        if index >= len(self.files):
+            return False, None
+        img = cv2.imread(str(self.files[index]), cv2.IMREAD_GRAYSCALE)
+        if img is None:
             self.unreadable += 1  # a broken file is counted and skipped, not fatal
             log.warning("camera %s: cannot read image %s, skipped", self.name, self.files[index].name)
-            index += 1
-        return None
+            return True, None
+        return True, np.asarray(img, np.uint8)
 
 
 class VideoFile(_Paced):
@@ -191,14 +193,14 @@ class VideoFile(_Paced):
         self.cap = cap
         self._pos = 0   # index of the frame the next grab() returns
 
-    def _read(self, index: int) -> tuple[int, Frame] | None:
+    def _read(self, index: int) -> tuple[bool, Frame | None]:
         while self._pos < index:    # frames that fell due unasked: decode-free skip
             if not self.cap.grab():
-                return None
+                return False, None
             self._pos += 1
         ok, frame = self.cap.read()
         self._pos += 1
-        return (index, np.asarray(frame, np.uint8)) if ok and frame is not None else None
+        return (True, np.asarray(frame, np.uint8)) if ok and frame is not None else (False, None)
 
     def close(self) -> None:
         self.cap.release()
@@ -305,6 +307,12 @@ def load_glyph_map(path: str | Path) -> GlyphMap:
 class GlyphLocalizer:
     """The robot's pose from glyph fixes fused with odometry, in the robot's map frame.
 
+    The map frame is the odometry frame; the first fix places it in the glyph
+    frame (``map_to_world``). A fix the fuser refuses (too far from odometry)
+    is believed anyway once ``RELOCALIZE_AFTER`` refused fixes in a row agree
+    with each other (the robot was carried, or odometry slipped), and
+    :meth:`relocalize` makes the next fix believed at once (a wheel drop).
+
     Parameters
     ----------
     frames
@@ -319,6 +327,11 @@ class GlyphLocalizer:
         ``time.monotonic``). A fix is taken where the robot was when its frame
         was taken, and carried to now by the odometry since then.
     """
+
+    #: refused fixes in a row, each agreeing with the one before, that are then believed
+    RELOCALIZE_AFTER = 5
+    #: how close (m) a refused fix comes to the previous one, carried by odometry, to agree
+    AGREE_M = 0.1
 
     def __init__(self, frames: FrameSource, glyph_map: GlyphMap, camera: Camera,
                  ceiling_height: float, *, fuser: GlyphOdometryFuser | None = None,
@@ -336,6 +349,9 @@ class GlyphLocalizer:
         self.clock = clock or own
         self._odom = Rigid2D.identity()
         self._history: deque[tuple[float, Rigid2D]] = deque(maxlen=256)   # (time, odometry)
+        self.relocalized = 0
+        self._run = 0                                              # refused fixes that agree
+        self._last_refused: tuple[Rigid2D, Rigid2D] | None = None  # (fix, odometry then)
         self._ended_logged = False
 
     def update(self, odometry: Rigid2D) -> Rigid2D:
@@ -343,15 +359,46 @@ class GlyphLocalizer:
         delta = self._odom.inverse() @ odometry
         self._odom = odometry
         self._history.append((self.clock(), odometry))
-        refused = self.fuser.refused
         fix = self._fix()
         if fix is not None and self.frames.stamp is not None:
             fix = fix @ (self._odometry_at(self.frames.stamp).inverse() @ odometry)
+        refused = self.fuser.refused
         world = self.fuser.update(delta, fix)
-        if fix is not None and self.fuser.refused > refused and \
-                (self.fuser.refused <= 5 or self.fuser.refused % 100 == 0):
-            log.warning("glyph fix #%d refused: %.2f m from the odometry prediction",
-                        self.fuser.refused, self.fuser.pose.distance(fix)[0])
+        if fix is not None and self.fuser.refused > refused:
+            world = self._on_refused(fix, odometry, world)
+        elif fix is not None:
+            self._run, self._last_refused = 0, None
+        return self._in_map_frame(world, odometry)
+
+    def relocalize(self) -> None:
+        """Take the next fix as it is, however far it is: the robot was lifted or carried.
+
+        The map frame keeps its place in the glyph frame, so the robot's pose in
+        the map jumps to where the glyphs say it is.
+        """
+        self.fuser.localized = False
+
+    def _on_refused(self, fix: Rigid2D, odometry: Rigid2D, world: Rigid2D) -> Rigid2D:
+        """Count a refused fix; believe a run of refused fixes that agree with each other."""
+        n = self.fuser.refused
+        if n <= 5 or n % 100 == 0:
+            log.warning("glyph fix #%d refused: %.2f m from the odometry prediction", n,
+                        self.fuser.pose.distance(fix)[0])
+        last = self._last_refused
+        agrees = last is not None and \
+            (last[0] @ (last[1].inverse() @ odometry)).distance(fix)[0] <= self.AGREE_M
+        self._run = self._run + 1 if agrees else 1
+        self._last_refused = (fix, odometry)
+        if self._run < self.RELOCALIZE_AFTER:
+            return world
+        log.warning("%d glyph fixes in a row agree with each other, not with odometry: taking "
+                    "them (was the robot moved by hand?)", self._run)
+        self.relocalized += 1
+        self._run, self._last_refused = 0, None
+        self.relocalize()
+        return self.fuser.update(Rigid2D.identity(), fix)
+
+    def _in_map_frame(self, world: Rigid2D, odometry: Rigid2D) -> Rigid2D:
         if self.map_to_world is None:
             if not self.fuser.localized:
                 return odometry
@@ -398,8 +445,8 @@ class GlyphLocalizer:
         """Counters for the node's status file."""
         f, last, m = self.fuser, self.last_fix, self.map_to_world
         return {"camera": self.frames.name, "frames": self.frames_seen, "fixes": f.fixes,
-                "refused": f.refused, "no_glyph": self.no_glyph, "unreadable": self.frames.unreadable,
-                "localized": f.localized, "pose_source": f.source,
+                "refused": f.refused, "relocalized": self.relocalized, "no_glyph": self.no_glyph, "unreadable": self.frames.unreadable,
+                "localized": m is not None, "pose_source": f.source,
                 "camera_finished": self.frames.finished,
                 "last_fix": None if last is None else {"ids": list(last.ids), "rms_m": last.rms},
                 "map_to_world": None if m is None else m.as_dict()}

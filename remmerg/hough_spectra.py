@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["hough_spectrum", "line_structure", "rotation_candidates", "projection_offsets"]
+__all__ = ["Projection", "hough_spectrum", "line_structure", "rotation_candidates", "projection_offsets"]
 
 FloatArray = NDArray[np.float64]
 
@@ -59,20 +59,20 @@ def hough_spectrum(points: FloatArray, resolution: float, theta_bins: int = 360,
     radius = int(np.ceil(np.abs(p).sum(axis=1).max())) + 1
     n_rho = 2 * radius + 1
     ht = np.zeros(n_rho * theta_bins, np.int64)
-    # Homogeneous points times (cos, sin, radius + 0.5): rho + radius + 0.5 is positive,
+    # (cos, sin, radius + 0.5) times homogeneous points: rho + radius + 0.5 is positive,
     # so the int cast rounds to the nearest bin.
-    proj = np.stack([np.cos(theta), np.sin(theta), np.full(theta_bins, radius + 0.5)]).astype(np.float32)
-    cols = np.arange(theta_bins, dtype=np.int32)
-    hom = np.hstack([p, np.ones((len(p), 1))]).astype(np.float32)
-    # Chunks of points bound the memory of the (N, theta) index array.
+    proj = np.stack([np.cos(theta), np.sin(theta), np.full(theta_bins, radius + 0.5)], axis=1).astype(np.float32)
+    # Votes are counted theta-major: one theta's votes land in one short run of bins.
+    base = (np.arange(theta_bins, dtype=np.int32) * n_rho)[:, None]
+    hom = np.vstack([p.T, np.ones((1, len(p)))]).astype(np.float32)
+    # Chunks of points bound the memory of the (theta, N) index array.
     chunk = max(1, 2_000_000 // theta_bins)
     for i in range(0, len(p), chunk):
         # OpenCV's product, not numpy's: BLAS would take every core for this thin one.
-        rho = np.asarray(cv2.gemm(hom[i:i + chunk], proj, 1.0, _NO_MAT, 0.0), np.float32).astype(np.int32)
-        rho *= theta_bins
-        rho += cols
+        rho = np.asarray(cv2.gemm(proj, hom[:, i:i + chunk], 1.0, _NO_MAT, 0.0), np.float32).astype(np.int32)
+        rho += base
         ht += np.bincount(rho.ravel(), minlength=n_rho * theta_bins)
-    h = ht.reshape(n_rho, theta_bins).astype(np.float32)
+    h = np.ascontiguousarray(ht.reshape(theta_bins, n_rho).T).astype(np.float32)
     if highpass >= 3:
         smooth = cv2.blur(h, (1, highpass), borderType=cv2.BORDER_CONSTANT)
         hs = (np.maximum(h - smooth, 0.0).astype(np.float64) ** 2).sum(axis=0)
@@ -166,6 +166,46 @@ def _highpass(h: FloatArray, width: int) -> FloatArray:
     return np.maximum(h - smooth, 0.0)
 
 
+class Projection:
+    """Map a's projection on one axis, correlated with many projections of b.
+
+    a's histogram (high-passed) and its DFT at each size used are computed once;
+    :meth:`offsets` is :func:`projection_offsets` against it.
+    """
+
+    def __init__(self, sa: FloatArray, resolution: float, *, highpass: int = 0) -> None:
+        self.resolution = resolution
+        self.highpass = highpass
+        self.a0 = float(sa.min()) if len(sa) else 0.0
+        self.ha = (_highpass(np.bincount(((sa - self.a0) / resolution).astype(np.int64)).astype(np.float64),
+                             highpass) if len(sa) else np.zeros(0))
+        self._spectra: dict[int, NDArray[np.complex128]] = {}
+
+    def offsets(self, sb: FloatArray, *, peaks: int = 6) -> list[float]:
+        """Offsets ``t`` (metres) so that projections ``sb + t`` best match a's, best first."""
+        if len(self.ha) == 0 or len(sb) == 0:
+            return []
+        b0 = float(sb.min())
+        hb = _highpass(np.bincount(((sb - b0) / self.resolution).astype(np.int64)).astype(np.float64),
+                       self.highpass)
+        la, lb = len(self.ha), len(hb)
+        n = cv2.getOptimalDFTSize(la + lb)
+        spec_a = self._spectra.get(n)
+        if spec_a is None:
+            spec_a = self._spectra[n] = np.fft.rfft(self.ha, n)
+        cc = np.fft.irfft(spec_a * np.conj(np.fft.rfft(hb, n)), n)
+        # Lag k (a index - b index) lives at cc[k mod n]; lay lags out in order.
+        lags = np.arange(-(lb - 1), la)
+        vals = cc[lags % n]
+        out = []
+        for i in _peaks(vals, peaks, circular=False, radius=2):
+            if vals[i] <= 0:
+                break
+            k = lags[i] + _parabolic(vals, int(i), circular=False)
+            out.append(self.a0 - b0 + k * self.resolution)
+        return out
+
+
 def projection_offsets(sa: FloatArray, sb: FloatArray, resolution: float, *, peaks: int = 6,
                        highpass: int = 0) -> list[float]:
     """Offsets ``t`` (metres) so that projections ``sb + t`` best match ``sa``.
@@ -174,22 +214,4 @@ def projection_offsets(sa: FloatArray, sb: FloatArray, resolution: float, *, pea
     (bins of ``resolution``) are cross-correlated and the ``peaks`` best local
     maxima returned, best first.
     """
-    if len(sa) == 0 or len(sb) == 0:
-        return []
-    a0, b0 = float(sa.min()), float(sb.min())
-    ha = np.bincount(((sa - a0) / resolution).astype(np.int64)).astype(np.float64)
-    hb = np.bincount(((sb - b0) / resolution).astype(np.int64)).astype(np.float64)
-    ha, hb = _highpass(ha, highpass), _highpass(hb, highpass)
-    la, lb = len(ha), len(hb)
-    n = cv2.getOptimalDFTSize(la + lb)
-    cc = np.fft.irfft(np.fft.rfft(ha, n) * np.conj(np.fft.rfft(hb, n)), n)
-    # Lag k (a index - b index) lives at cc[k mod n]; lay lags out in order.
-    lags = np.arange(-(lb - 1), la)
-    vals = cc[lags % n]
-    out = []
-    for i in _peaks(vals, peaks, circular=False, radius=2):
-        if vals[i] <= 0:
-            break
-        k = lags[i] + _parabolic(vals, int(i), circular=False)
-        out.append(a0 - b0 + k * resolution)
-    return out
+    return Projection(sa, resolution, highpass=highpass).offsets(sb, peaks=peaks)
