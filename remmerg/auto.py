@@ -204,6 +204,24 @@ class AutoMerger(LocalMerger):
         run.settled += [best] + [c for c in out if not any(c is o for o in pool)]
         return out
 
+    def _stop(self, a: OccupancyGrid, b: OccupancyGrid, res: MergeResult, pool: list[Candidate],
+              tops: list[Candidate], options: MergeOptions, run: _Run
+              ) -> tuple[bool, list[Candidate]]:
+        """Whether ``res`` (just pooled) ends the search, and the pool (its best
+        sharpened when the decision needed it); ``tops`` gets ``res``'s best."""
+        if not self.stop_at_threshold or res.best is None:
+            return False, pool
+        if any(self._agree(b, res.best, c) for c in tops):
+            return True, pool
+        tops.append(res.best)
+        if res.accepted(options.threshold):
+            # Stop on the pose auto will return: a best that sharpening drops
+            # below the threshold leaves the decision to the next merger.
+            pool = self._settle(a, b, pool, options, run)
+            if max(c.score for c in pool) >= options.threshold:
+                return True, pool
+        return self._trusted(res), pool
+
     def _propose(self, a: OccupancyGrid, b: OccupancyGrid,
                  options: MergeOptions) -> list[Candidate] | MergeResult:
         names = self.mergers()
@@ -229,18 +247,8 @@ class AutoMerger(LocalMerger):
             pool.extend(c if c.merger else replace(c, merger=name) for c in res.candidates)
             if res.stats.get("sharpened", 0.0) >= 1.0:
                 run.sharpened.add(name)
-            if self.stop_at_threshold and res.best is not None and \
-                    any(self._agree(b, res.best, c) for c in tops):
-                break
-            if res.best is not None:
-                tops.append(res.best)
-            accepted = res.accepted(options.threshold)
-            if self.stop_at_threshold and accepted:
-                # Stop on the pose auto will return: a best that sharpening drops
-                # below the threshold leaves the decision to the next merger.
-                pool = self._settle(a, b, pool, options, run)
-                accepted = max(c.score for c in pool) >= options.threshold
-            if self.stop_at_threshold and (accepted or self._trusted(res)):
+            stop, pool = self._stop(a, b, res, pool, tops, options, run)
+            if stop:
                 break
         if not pool:
             return MergeResult((), "; ".join(run.reasons), self.name, run.stats)
