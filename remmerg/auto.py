@@ -230,6 +230,7 @@ class AutoMerger(LocalMerger):
         start = time.perf_counter()
         run = _Run()
         pool: list[Candidate] = []
+        hidden: list[Candidate] = []  # members' candidates dropped as rejected
         tops: list[Candidate] = []  # best candidate of each merger run so far
         for i, name in enumerate(names):
             left = None if options.time_budget is None else \
@@ -241,6 +242,7 @@ class AutoMerger(LocalMerger):
             res = get_merger(name).propose(a, b, self._rejected, replace(options, time_budget=left))
             run.stats[f"time_{name}"] = time.perf_counter() - t0
             run.stats["ran"] = float(i + 1)
+            hidden.extend(res.skipped)
             if not res:
                 run.reasons.append(f"{name}: {res.reason}")
                 continue
@@ -251,11 +253,11 @@ class AutoMerger(LocalMerger):
             if stop:
                 break
         if not pool:
-            return MergeResult((), "; ".join(run.reasons), self.name, run.stats)
+            return MergeResult((), "; ".join(run.reasons), self.name, run.stats, tuple(hidden))
         pool = self._settle(a, b, pool, options, run)
         best = max(pool, key=lambda c: c.score)
         run.stats["best_index"] = float(names.index(best.merger)) if best.merger in names else -1.0
-        return MergeResult(tuple(pool), "", self.name, run.stats)
+        return MergeResult(tuple(pool), "", self.name, run.stats, tuple(hidden))
 
 
 @dataclass

@@ -367,7 +367,7 @@ class Engine:
         rule = self.params.accept_rule(thr)
         extra: list[tuple[Rigid2D, float, int]] = []
         if best.score >= thr and rule.ambiguity > 0:
-            extra += self._doubted(left, right, thr - rule.ambiguity)
+            extra += self._doubted(left, right, thr - rule.ambiguity, res.skipped)
             won = best.merger or res.merger or self.merger.name
             for name in self.params.rival_mergers:
                 if name != won:
@@ -380,16 +380,24 @@ class Engine:
         return self._decide(left, right, best.transform, best.score, thr,
                             best.merger or res.merger or self.merger.name, "", emit, verdict)
 
-    def _doubted(self, left: str, right: str, floor: float) -> list[tuple[Rigid2D, float, int]]:
-        """Proposal entries of the pair still scoring >= ``floor`` (placements dropped
-        as ambiguous, or just under the threshold): the merger skips them, but they
-        remain rivals of any other placement. Their overlap passed when they were
-        made, so it is not counted again (a huge count)."""
-        out = []
+    def _doubted(self, left: str, right: str, floor: float,
+                 skipped: Iterable[Candidate] = ()) -> list[tuple[Rigid2D, float, int]]:
+        """Placements of the pair the merger did not offer but that still rival a
+        new one: its proposal entries still scoring >= ``floor`` (dropped as
+        ambiguous, or just under the threshold; their overlap passed when they were
+        made, so it is not counted again -- a huge count), and the candidates it
+        skipped as rejected (``skipped``), unless a *deleted* entry -- evidence
+        against them -- lies there."""
+        out, against = [], []
         for e in self.rejected.for_pair(left, right):
+            t = e.hyp.transform if e.hyp.left == left else e.hyp.transform.inverse()
             if e.kind == PROPOSAL and e.hyp.score >= floor:
-                t = e.hyp.transform if e.hyp.left == left else e.hyp.transform.inverse()
                 out.append((t, e.hyp.score, 1 << 62))
+            elif e.kind == DELETED:
+                against.append(t)
+        dist, angle = self._tolerance(left)
+        out += [(c.transform, c.score, c.overlap_cells) for c in skipped
+                if not any(c.transform.close_to(t, dist=dist, angle=angle) for t in against)]
         return out
 
     def _attempt_component(self, x: str, y: str, sub: str, sig: str,

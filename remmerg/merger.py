@@ -96,12 +96,18 @@ class Candidate:
 
 @dataclass(frozen=True, slots=True)
 class MergeResult:
-    """Candidates best first (at most hset); falsy when there are none."""
+    """Candidates best first (at most hset); falsy when there are none.
+
+    ``skipped``: the best candidates (at most hset) dropped because they lie on a
+    rejected transform of the pair -- not proposed again, but still placements
+    that an acceptance rule may count as rivals (:mod:`remmerg.acceptance`).
+    """
 
     candidates: tuple[Candidate, ...] = ()
     reason: str = ""
     merger: str = ""
     stats: dict[str, float] = field(default_factory=dict)
+    skipped: tuple[Candidate, ...] = ()
 
     def __bool__(self) -> bool:
         return bool(self.candidates)
@@ -161,6 +167,7 @@ class LocalMerger(ABC):
             return replace(raw, merger=raw.merger or self.name)
         cands = list(raw.candidates if isinstance(raw, MergeResult) else raw)
         stats = dict(raw.stats) if isinstance(raw, MergeResult) else {}
+        dropped = list(raw.skipped) if isinstance(raw, MergeResult) else []
         cell = max(a.resolution, b.resolution)
         rej_d, rej_a = opts.reject_cells * cell, math.radians(opts.reject_degrees)
         kept: list[Candidate] = []
@@ -168,6 +175,7 @@ class LocalMerger(ABC):
         for c in sorted(cands, key=lambda c: -c.score):
             if _is_near(c.transform, rejected, rej_d, rej_a):
                 skipped += 1
+                dropped.append(c)
                 continue
             if _is_near(c.transform, (k.transform for k in kept), cell, math.radians(1.0)):
                 continue
@@ -175,10 +183,11 @@ class LocalMerger(ABC):
             if len(kept) >= opts.hset:
                 break
         stats["skipped_rejected"] = skipped
+        hidden = tuple(sorted(dropped, key=lambda c: -c.score)[:opts.hset])
         if not kept:
             why = "every candidate was rejected before" if skipped else "no candidate found"
-            return MergeResult((), why, self.name, stats)
-        return MergeResult(tuple(kept), "", self.name, stats)
+            return MergeResult((), why, self.name, stats, hidden)
+        return MergeResult(tuple(kept), "", self.name, stats, hidden)
 
     @abstractmethod
     def _propose(self, a: OccupancyGrid, b: OccupancyGrid,
