@@ -104,3 +104,42 @@ def test_guard_refuses_close_rivals_and_thin_overlaps(rival, frac, refused):
 def test_verdict_reason_reads_well():
     assert Verdict(True, 0.97, 0.95).reason == "score 0.970 >= 0.950"
     assert Verdict(False, 0.97, 0.95, refusal="ambiguous: x").reason == "refused: ambiguous: x"
+
+
+def test_candidates_on_rejected_transforms_are_skipped_but_reported():
+    from remmerg.merger import LocalMerger
+
+    w = asymmetric_room()
+    a, b = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
+    t1, t2 = Rigid2D(3.0, 0.0, 0.0), Rigid2D(3.0, 0.0, np.pi)
+
+    class Two(LocalMerger):
+        name = "two"
+
+        def _propose(self, a, b, options):
+            ev = options.evaluator(a, b).evaluate
+            return [Candidate.scored(t, ev(t), self.name) for t in (t1, t2)]
+
+    res = Two().propose(a, b, [t2])
+    assert [c.transform for c in res.candidates] == [t1]
+    assert [c.transform for c in res.skipped] == [t2]
+    everything = Two().propose(a, b, [t1, t2])
+    assert not everything and len(everything.skipped) == 2
+
+
+def test_the_engine_counts_skipped_placements_as_rivals_unless_deleted():
+    from remmerg.engine import Engine, EngineParams
+    from remmerg.tree import DELETED, PROPOSAL, Hypothesis
+
+    w = asymmetric_room()
+    eng = Engine(EngineParams(merger="hough"))
+    eng.update_map("A", window(w, 0, 80), 0)
+    eng.update_map("B", window(w, 0, 80, frame_x=3.0), 0)
+    eng.iterate()  # takes the maps in
+    assert not list(eng.rejected.for_pair("A", "B"))
+    t_p, t_d = Rigid2D(9.0, 0.0, 0.0), Rigid2D(-9.0, 0.0, 0.0)
+    for t, kind in ((t_p, PROPOSAL), (t_d, DELETED)):
+        eng.rejected.add(Hypothesis.make("A", "B", t, 0.5, 0.95, cell=RES), kind=kind)
+    skipped = [Candidate(t, 0.97, overlap_cells=500) for t in (t_p, t_d)]
+    rivals = eng._doubted("A", "B", 0.9, skipped)
+    assert [(t, s) for t, s, _ in rivals] == [(t_p, 0.97)]  # stale proposal score 0.5 not counted
