@@ -55,8 +55,8 @@ class EngineParams:
     merger's own candidates, the ambiguity guard scores *probes* of the winning
     transform (``probe_rivals``: half-turn about the overlap, shifts by the left
     map's ``probe_periods`` strongest repeat vectors; :mod:`remmerg.rivals`) and
-    the candidates of each of ``rival_mergers`` (a second opinion; none by
-    default); those rivals count where they overlap at least ``rival_overlap`` of
+    the candidates of each of ``rival_mergers`` (a second opinion; ``hough`` by
+    default, asked only when another merger produced the winner); those rivals count where they overlap at least ``rival_overlap`` of
     the smaller map. ``probe_rivals=False, rival_mergers=()`` is the round-1 guard.
 
     With ``recheck_refine`` a hypothesis that falls under its threshold is
@@ -91,7 +91,7 @@ class EngineParams:
     probe_rivals: bool = True
     probe_periods: int = 2
     probe_fits: int = 0
-    rival_mergers: tuple[str, ...] = ()
+    rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
     reject_cells: float = 1.5
     reject_degrees: float = 1.5

@@ -239,6 +239,7 @@ def test_a_merge_found_ambiguous_on_grown_maps_is_dropped_not_condemned(grow, ke
     truth = Rigid2D(6.0, 0.0, 0.0)
     wrong = Rigid2D(PERIOD * RES, 0.0, 0.0) @ truth
     engine = Engine(EngineParams(merger="firstlook", probe_rivals=False, accept_overlap=0.0,
+                                 rival_mergers=(),
                                  recheck_guard=grow), FirstLookMerger(wrong, truth))
     engine.update_map("A", a, 0)
     engine.update_map("B", window(w, 60, 140, frame_x=6.0), 0)
