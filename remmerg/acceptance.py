@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from .evalim import EvalResult
 from .features import refine
 from .grid import OccupancyGrid
-from .merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult
+from .merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merger
 from .rivals import probe_rival
 from .transform import Rigid2D
 
@@ -46,7 +46,10 @@ class AcceptRule:
     best to count as a rival; ``rival_overlap``: the share of the smaller map a
     rival must overlap to count (0: any that scores); ``probe_periods``: repeat
     vectors of the first map probed, each with both signs; ``probe_fits``: other
-    fits of the second map on the first (:func:`remmerg.rivals.other_fits`) probed.
+    fits of the second map on the first (:func:`remmerg.rivals.other_fits`) probed;
+    ``rival_mergers``: mergers asked for a second opinion (their candidates are
+    rivals) when another merger produced the best -- one returning a single
+    consensus placement offers no rival of its own.
     """
 
     threshold: float = DEFAULT_THRESHOLD
@@ -58,11 +61,13 @@ class AcceptRule:
     rival_cells: float = 10.0
     rival_degrees: float = 10.0
     rival_overlap: float = 0.2
+    rival_mergers: tuple[str, ...] = ("hough",)
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
         """The thesis's rule: the bare threshold, no guard."""
-        return cls(threshold=threshold, ambiguity=0.0, accept_overlap=0.0, probe_rivals=False)
+        return cls(threshold=threshold, ambiguity=0.0, accept_overlap=0.0, probe_rivals=False,
+                   rival_mergers=())
 
     @property
     def guarded(self) -> bool:
@@ -140,7 +145,8 @@ def guard(score: float, rival: float | None, overlap_fraction: float | None,
 def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptRule | None = None,
           *, options: MergeOptions | None = None,
           evaluate: Callable[[Rigid2D], EvalResult] | None = None,
-          extra: Sequence[tuple[Rigid2D, float, int]] = (), cell: float | None = None) -> Verdict:
+          extra: Sequence[tuple[Rigid2D, float, int]] = (), cell: float | None = None,
+          rejected: Sequence[Rigid2D] = ()) -> Verdict:
     """Apply the acceptance rule to ``result``'s best candidate (b placed in a).
 
     Parameters
@@ -161,6 +167,8 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
         of the smaller map (as probes do; the merger's own candidates always count).
     cell
         Metres per cell for the rival distance (default: the coarser map's).
+    rejected
+        The pair's rejected transforms, handed to the second-opinion mergers.
 
     Returns
     -------
@@ -180,7 +188,11 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
     cell = cell or max(a.resolution, b.resolution)
     dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
     pool = [(c.transform, c.score) for c in result.candidates[1:]]
-    pool += [(t, s) for t, s, n in extra if counts(n)]
+    won = best.merger or result.merger
+    opinions = [(c.transform, c.score, c.overlap_cells) for name in rule.rival_mergers
+                if rule.ambiguity > 0 and name != won
+                for c in get_merger(name).propose(a, b, rejected, options).candidates]
+    pool += [(t, s) for t, s, n in (*extra, *opinions) if counts(n)]
     rival = best_rival(pool, best.transform, dist=dist, angle=angle)
     if rule.ambiguity > 0 and rule.probe_rivals:
         ev = evaluate or (options or MergeOptions()).evaluator(a, b).evaluate

@@ -42,6 +42,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
+from dataclasses import replace
 from typing import Any
 
 from .acceptance import Verdict, judge
@@ -368,15 +369,11 @@ class Engine:
         extra: list[tuple[Rigid2D, float, int]] = []
         if best.score >= thr and rule.ambiguity > 0:
             extra += self._doubted(left, right, thr - rule.ambiguity, res.skipped)
-            won = best.merger or res.merger or self.merger.name
-            for name in self.params.rival_mergers:
-                if name != won:
-                    extra += [(c.transform, c.score, c.overlap_cells) for c in get_merger(name)
-                              .propose(self.render(left), self.render(right), rejected,
-                                       self._options).candidates]
-        verdict = judge(self.render(left), self.render(right), res, rule,
+        if not (best.merger or res.merger):
+            res = replace(res, merger=self.merger.name)
+        verdict = judge(self.render(left), self.render(right), res, rule, options=self._options,
                         evaluate=self._evaluator(left, right).evaluate, extra=extra,
-                        cell=self._cell(left))
+                        cell=self._cell(left), rejected=rejected)
         return self._decide(left, right, best.transform, best.score, thr,
                             best.merger or res.merger or self.merger.name, "", emit, verdict)
 

@@ -120,7 +120,7 @@ class EngineParams:
         return AcceptRule(threshold=threshold, ambiguity=self.ambiguity,
                           accept_overlap=self.accept_overlap, probe_rivals=self.probe_rivals,
                           probe_periods=self.probe_periods, probe_fits=self.probe_fits,
-                          rival_cells=self.rival_cells,
+                          rival_cells=self.rival_cells, rival_mergers=self.rival_mergers,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 
     def merge_options(self) -> MergeOptions:

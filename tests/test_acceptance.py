@@ -37,7 +37,7 @@ def test_below_threshold_is_not_accepted_and_not_refused():
 def test_a_unique_placement_is_accepted_with_its_evidence():
     w = asymmetric_room()
     a, b = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
-    v = judge(a, b, one(a, b, Rigid2D(3.0, 0.0, 0.0)))
+    v = judge(a, b, one(a, b, Rigid2D(3.0, 0.0, 0.0)), AcceptRule(rival_mergers=()))
     assert v.accepted and v.refusal == ""
     assert v.overlap_fraction is not None and v.overlap_fraction > 0.9
     assert "overlap" in v.reason
@@ -61,7 +61,9 @@ def test_a_shift_by_one_aisle_is_refused_by_the_period_probe():
     wrong = Rigid2D(PERIOD * RES, 0.0, 0.0) @ Rigid2D(6.0, 0.0, 0.0)
     res = one(a, b, wrong)
     assert not judge(a, b, res).accepted
-    assert judge(a, b, res, AcceptRule(probe_rivals=False)).accepted
+    assert judge(a, b, res, AcceptRule(probe_rivals=False, rival_mergers=())).accepted
+    # A Hough second opinion holds the other aisles too.
+    assert not judge(a, b, res, AcceptRule(probe_rivals=False)).accepted
 
 
 def test_a_thin_overlap_is_refused():
@@ -81,7 +83,7 @@ def test_another_mergers_rival_counts_only_where_it_overlaps():
     a, b = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
     res = one(a, b, Rigid2D(3.0, 0.0, 0.0))
     far = Rigid2D(30.0, 0.0, 0.0)
-    rule = AcceptRule(probe_rivals=False)
+    rule = AcceptRule(probe_rivals=False, rival_mergers=())
     assert not judge(a, b, res, rule, extra=[(far, 0.99, 10 ** 6)]).accepted
     assert judge(a, b, res, rule, extra=[(far, 0.99, 3)]).accepted
 
