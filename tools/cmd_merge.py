@@ -20,6 +20,8 @@ from typing import Any
 from remmerg.tools.common import (
     ArgumentParser,
     UsageError,
+    add_guard_options,
+    check_guard_options,
     check_out_dir,
     cli_entry,
     print_json,
@@ -95,12 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adaptive threshold: H - 0.002 (k - 2) for a merge of k maps")
     p.add_argument("--component-merging", action="store_true",
                    help="in a deadlock, try an item against the parts of another")
-    p.add_argument("--ambiguity", type=float, default=EngineParams().ambiguity, metavar="A",
-                   help="refuse a merge when a distinct placement scores within A of the best "
-                        f"(default {EngineParams().ambiguity}; 0: the thesis's rule)")
-    p.add_argument("--accept-overlap", type=float, default=EngineParams().accept_overlap,
-                   metavar="F", help="refuse a merge sharing less than F of the smaller map "
-                   f"(default {EngineParams().accept_overlap}; 0: the thesis's rule)")
+    add_guard_options(p)
     p.add_argument("--recheck-guard", type=float, default=EngineParams().recheck_guard,
                    metavar="G", help="judge a passing hypothesis again by the acceptance rule "
                    "each time its maps grew by G of their known cells; an ambiguous one is "
@@ -161,9 +158,7 @@ def parse_config(argv: list[str] | None) -> MergeConfig:
            f"--threshold must lie in [0, 1], got {a.threshold}")
     _check(a.t_max is None or (math.isfinite(a.t_max) and a.t_max > 0),
            f"--t-max must be a positive number of seconds, got {a.t_max}")
-    _check(0.0 <= a.ambiguity <= 1.0, f"--ambiguity must lie in [0, 1], got {a.ambiguity}")
-    _check(0.0 <= a.accept_overlap <= 1.0,
-           f"--accept-overlap must lie in [0, 1], got {a.accept_overlap}")
+    check_guard_options(a)
     _check(math.isfinite(a.recheck_guard) and a.recheck_guard >= 0,
            f"--recheck-guard must be >= 0, got {a.recheck_guard}")
     merger = a.merger or default_merger()

@@ -19,7 +19,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from remmerg.tools.common import ArgumentParser, UsageError, check_map_file, cli_entry, print_json
+from remmerg.tools.common import (
+    ArgumentParser,
+    UsageError,
+    add_guard_options,
+    check_guard_options,
+    check_map_file,
+    cli_entry,
+    print_json,
+)
 
 from remmerg.acceptance import AcceptRule, Verdict, judge
 from remmerg.evalim import DEFAULT_D_MAX
@@ -95,12 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"EvaLIM distance tolerance in cells of the finer map (default {DEFAULT_D_MAX})")
     p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, metavar="H",
                    help=f"accept when the best score is >= H, in [0, 1] (default {DEFAULT_THRESHOLD})")
-    p.add_argument("--ambiguity", type=float, default=AcceptRule().ambiguity, metavar="A",
-                   help="refuse when a distinct placement scores within A of the best "
-                        f"(default {AcceptRule().ambiguity}; 0: off)")
-    p.add_argument("--accept-overlap", type=float, default=AcceptRule().accept_overlap,
-                   metavar="F", help="refuse when the maps share less than F of the smaller "
-                   f"map's known cells (default {AcceptRule().accept_overlap}; 0: off)")
+    add_guard_options(p)
     p.add_argument("--merger", default=None, metavar="NAME",
                    help=f"local merger: {', '.join(names)} (default {default_merger()})")
     p.add_argument("--time-budget", type=float, default=None, metavar="S",
@@ -120,9 +123,7 @@ def parse_config(argv: list[str] | None) -> PairConfig:
         raise UsageError(f"--threshold must lie in [0, 1], got {a.threshold}")
     if a.time_budget is not None and not (math.isfinite(a.time_budget) and a.time_budget > 0):
         raise UsageError(f"--time-budget must be a positive number of seconds, got {a.time_budget}")
-    for flag, v in (("--ambiguity", a.ambiguity), ("--accept-overlap", a.accept_overlap)):
-        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-            raise UsageError(f"{flag} must lie in [0, 1], got {v}")
+    check_guard_options(a)
     merger = a.merger or default_merger()
     if merger not in available_mergers():
         raise UsageError(f"unknown merger {merger!r}; available: {', '.join(available_mergers())}")

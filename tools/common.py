@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 
-__all__ = ["ArgumentParser", "cli_entry", "shared_maps", "print_json", "progress", "UsageError",
+__all__ = ["ArgumentParser", "add_guard_options", "check_guard_options", "cli_entry", "shared_maps", "print_json", "progress", "UsageError",
            "check_out_dir", "check_map_file", "write_trinary"]
 
 
@@ -39,6 +39,27 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())} "
                      f"(see '{self.prog} --help')\n")
+
+
+def add_guard_options(p: argparse.ArgumentParser) -> None:
+    """``--ambiguity`` and ``--accept-overlap``: the guards of the acceptance rule
+    (:class:`remmerg.acceptance.AcceptRule`), shared by ``pair`` and ``merge``."""
+    from remmerg.acceptance import AcceptRule
+
+    rule = AcceptRule()
+    p.add_argument("--ambiguity", type=float, default=rule.ambiguity, metavar="A",
+                   help="refuse a placement when a distinct one scores within A of it "
+                        f"(default {rule.ambiguity}; 0: the thesis's rule)")
+    p.add_argument("--accept-overlap", type=float, default=rule.accept_overlap, metavar="F",
+                   help="refuse a placement whose maps share less than F of the smaller map's "
+                        f"known cells (default {rule.accept_overlap}; 0: the thesis's rule)")
+
+
+def check_guard_options(a: argparse.Namespace) -> None:
+    """UsageError unless the guard options of :func:`add_guard_options` lie in [0, 1]."""
+    for flag, v in (("--ambiguity", a.ambiguity), ("--accept-overlap", a.accept_overlap)):
+        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+            raise UsageError(f"{flag} must lie in [0, 1], got {v}")
 
 
 def shared_maps() -> Path:
