@@ -278,9 +278,12 @@ class Engine:
                     for e in self.rejected.for_pair(h.left, h.right)]
         fresh = self.merger.propose(a, b, rejected, self._options)
         mine = Candidate(h.transform, r.score, r.s_occ, r.s_free, r.overlap_cells, h.merger)
-        verdict = judge(a, b, MergeResult((mine, *fresh.candidates)),
-                        self.params.accept_rule(h.threshold),
-                        evaluate=self._evaluator(h.left, h.right).evaluate, cell=self._cell(h.left))
+        rule = self.params.accept_rule(h.threshold)
+        verdict = judge(a, b, MergeResult((mine, *fresh.candidates), merger=h.merger), rule,
+                        options=self._options, rejected=rejected,
+                        evaluate=self._evaluator(h.left, h.right).evaluate, cell=self._cell(h.left),
+                        extra=self._doubted(h.left, h.right, h.threshold - rule.ambiguity,
+                                            fresh.skipped))
         return verdict.refusal if verdict.refusal.startswith("ambiguous") else ""
 
     def _delete(self, hid: str, reason: str, emit: Callable[[Event], None],
