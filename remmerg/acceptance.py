@@ -49,7 +49,9 @@ class AcceptRule:
     fits of the second map on the first (:func:`remmerg.rivals.other_fits`) probed;
     ``rival_mergers``: mergers asked for a second opinion (their candidates are
     rivals) when another merger produced the best -- one returning a single
-    consensus placement offers no rival of its own.
+    consensus placement offers no rival of its own; ``margin_overlap``: below this
+    overlap share the ambiguity margin grows as ``ambiguity * margin_overlap /
+    overlap`` (less shared map, less evidence: a clearer win is asked; 0: fixed).
     """
 
     threshold: float = DEFAULT_THRESHOLD
@@ -62,6 +64,7 @@ class AcceptRule:
     rival_degrees: float = 10.0
     rival_overlap: float = 0.2
     rival_mergers: tuple[str, ...] = ("hough",)
+    margin_overlap: float = 0.0
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
@@ -133,8 +136,11 @@ def guard(score: float, rival: float | None, overlap_fraction: float | None,
     """(note, refusal) for a candidate at or above the threshold: refusal is why
     a guard refuses it ("" when none does), note the evidence."""
     note = "" if rival is None else f"best distinct rival {rival:.3f}"
-    if rule.ambiguity > 0 and rival is not None and rival > score - rule.ambiguity:
-        return note, f"ambiguous: {note} within {rule.ambiguity:.3f}"
+    margin = rule.ambiguity
+    if rule.margin_overlap > 0 and overlap_fraction:
+        margin *= max(1.0, rule.margin_overlap / overlap_fraction)
+    if rule.ambiguity > 0 and rival is not None and rival > score - margin:
+        return note, f"ambiguous: {note} within {margin:.3f}"
     if rule.accept_overlap > 0 and overlap_fraction is not None:
         note += f"{'; ' if note else ''}overlap {100 * overlap_fraction:.0f}% of the smaller map"
         if overlap_fraction < rule.accept_overlap:

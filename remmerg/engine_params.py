@@ -91,6 +91,7 @@ class EngineParams:
     probe_rivals: bool = True
     probe_periods: int = 2
     probe_fits: int = 0
+    margin_overlap: float = 0.0
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
     reject_cells: float = 1.5
@@ -121,6 +122,7 @@ class EngineParams:
                           accept_overlap=self.accept_overlap, probe_rivals=self.probe_rivals,
                           probe_periods=self.probe_periods, probe_fits=self.probe_fits,
                           rival_cells=self.rival_cells, rival_mergers=self.rival_mergers,
+                          margin_overlap=self.margin_overlap,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 
     def merge_options(self) -> MergeOptions:

@@ -142,7 +142,7 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> F
                           keep_margin=args.keep_margin, ambiguity=args.ambiguity,
                           accept_overlap=args.accept_overlap, probe_rivals=not args.no_probe,
                           rival_mergers=tuple(args.rival_mergers), probe_fits=args.probe_fits,
-                          recheck_guard=args.recheck_guard,
+                          recheck_guard=args.recheck_guard, margin_overlap=args.margin_overlap,
                           rival_overlap=args.rival_overlap,
                           recheck_refine=not args.no_retune)
     eng = Engine(params)
@@ -351,6 +351,9 @@ def main(argv: list[str] | None = None) -> int:
                    metavar="G", help="judge a passing hypothesis again by the acceptance rule "
                    "each time its maps grew by G of their known cells "
                    f"(default {EngineParams().recheck_guard}; 0: never)")
+    p.add_argument("--margin-overlap", type=float, default=EngineParams().margin_overlap,
+                   metavar="F", help="below this overlap share the ambiguity margin grows as "
+                   f"1/overlap (default {EngineParams().margin_overlap}; 0: fixed margin)")
     p.add_argument("--probe-fits", type=int, default=EngineParams().probe_fits, metavar="N",
                    help="also probe the N strongest other fits of the right map on the left "
                         f"(cross-correlation peaks; default {EngineParams().probe_fits})")
