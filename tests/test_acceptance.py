@@ -145,3 +145,12 @@ def test_the_engine_counts_skipped_placements_as_rivals_unless_deleted():
     skipped = [Candidate(t, 0.97, overlap_cells=500) for t in (t_p, t_d)]
     rivals = eng._doubted("A", "B", 0.9, skipped)
     assert [(t, s) for t, s, _ in rivals] == [(t_p, 0.97)]  # stale proposal score 0.5 not counted
+
+
+def test_an_overlap_scaled_margin_asks_thin_overlaps_for_a_clearer_win():
+    # Best 0.98, rival 0.92: a clear win at the fixed 0.05 margin; at 25 % overlap
+    # with margin_overlap 0.5 the margin doubles to 0.10 and the win is not clear.
+    assert guard(0.98, 0.92, 0.25, AcceptRule())[1] == ""
+    note, refusal = guard(0.98, 0.92, 0.25, AcceptRule(margin_overlap=0.5))
+    assert refusal.startswith("ambiguous") and "0.100" in refusal
+    assert guard(0.98, 0.92, 0.6, AcceptRule(margin_overlap=0.5))[1] == ""  # ample overlap
