@@ -102,7 +102,10 @@ class EngineParams:
 
     def __post_init__(self) -> None:
         # A state read back from msgpack gives a list: keep the field hashable.
-        object.__setattr__(self, "rival_mergers", tuple(self.rival_mergers))
+        names = self.rival_mergers
+        if isinstance(names, str):  # "hough" or "hough,features" from a flag, not letters
+            names = tuple(n.strip() for n in names.split(",") if n.strip())
+        object.__setattr__(self, "rival_mergers", tuple(names))
         if self.hset < 1 or self.d_max < 0 or self.log_size < 0 or self.max_rejected_per_pair < 1:
             raise ValueError("hset, max_rejected_per_pair >= 1 and d_max, log_size >= 0 required")
         if not 0.0 <= self.threshold <= 1.0:

@@ -155,6 +155,12 @@ def test_a_right_merge_that_drifts_is_retuned_not_deleted(refine, kept):
                                     angle=math.radians(1.0))
 
 
+def test_rival_mergers_given_as_text_are_names_not_letters():
+    assert EngineParams(rival_mergers="hough").rival_mergers == ("hough",)  # type: ignore[arg-type]
+    assert EngineParams(rival_mergers="hough, features").rival_mergers == ("hough", "features")  # type: ignore[arg-type]
+    assert EngineParams(rival_mergers="").rival_mergers == ()  # type: ignore[arg-type]
+
+
 def test_params_round_trip_keeps_rival_mergers_a_tuple():
     p = EngineParams.from_dict({**EngineParams().to_dict(), "rival_mergers": ["hough"]})
     assert p.rival_mergers == ("hough",) and p == EngineParams(rival_mergers=("hough",))
