@@ -32,8 +32,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .correlation import sharpen
-from .features import map_view
+from .correlation import sharpen_kept
+from .features import pair_views
 from .grid import OccupancyGrid
 from .merger import (
     Candidate,
@@ -108,14 +108,11 @@ def sharpen_best(a: OccupancyGrid, b: OccupancyGrid, pool: Sequence[Candidate],
     best = out[i]
     if not floor <= best.score < ceiling:
         return out
-    res = min(a.resolution, b.resolution)
-    va, vb = map_view(a, res), map_view(b, res)
-    if va is None or vb is None:
+    views = pair_views(a, b)
+    if views is None:
         return out
-    t = sharpen(va, vb, [best.transform], window=SHARPEN_WINDOW)[0]
-    r = options.evaluator(a, b).evaluate(t)
-    if r.score >= best.score - margin:
-        out[i] = Candidate.scored(t, r, best.merger)
+    out[i] = sharpen_kept(*views, best, options.evaluator(a, b).evaluate, margin, best.merger,
+                          window=SHARPEN_WINDOW)
     return out
 
 

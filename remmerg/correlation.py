@@ -18,18 +18,20 @@ with the EvaLIM refinement.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from .features import MapView, WallIcp, map_view, polish
+from .evalim import EvalResult
+from .features import MapView, WallIcp, pair_views, polish
 from .grid import OCCUPIED, UNKNOWN, Lattice, OccupancyGrid
 from .merger import Candidate, LocalMerger, MergeOptions, MergeResult, register_merger
 from .transform import Rigid2D
 
-__all__ = ["CorrelationMerger", "sharpen", "wall_field"]
+__all__ = ["CorrelationMerger", "sharpen", "sharpen_kept", "wall_field"]
 
 #: Fewest occupied cells (at the coarse level) in each map worth correlating.
 MIN_WALL_CELLS = 10
@@ -227,10 +229,11 @@ class CorrelationMerger(LocalMerger):
 
     def _propose(self, a: OccupancyGrid, b: OccupancyGrid,
                  options: MergeOptions) -> list[Candidate] | MergeResult:
-        res = min(a.resolution, b.resolution)
-        va, vb = map_view(a, res), map_view(b, res)
-        if va is None or vb is None:
+        views = pair_views(a, b)
+        if views is None:
             return MergeResult((), "a map has no known cells", self.name)
+        va, vb = views
+        res = va.lattice.resolution
         f = max(1, math.ceil(max(*va.states.shape, *vb.states.shape) / self.coarse_cells))
         top = _Level(va, vb, f, self.sigma)
         stats = {"factor": float(f), "walls_a": float(top.a.walls), "walls_b": float(top.b.walls)}
@@ -327,6 +330,16 @@ def sharpen(va: MapView, vb: MapView, poses: list[Rigid2D], *, sigma: float = 1.
             _, t = _yaw_shift(level, t, t.apply(centre_b), math.radians(d), 2)
         out.append(t)
     return out
+
+
+def sharpen_kept(va: MapView, vb: MapView, c: Candidate,
+                 evaluate: Callable[[Rigid2D], EvalResult], margin: float, merger: str,
+                 window: int | None = None) -> Candidate:
+    """``c`` moved by :func:`sharpen`, kept unless its EvaLIM is lower than ``c``'s
+    by more than ``margin`` (then ``c`` itself); the moved one is named ``merger``."""
+    t = sharpen(va, vb, [c.transform], window=window)[0]
+    r = evaluate(t)
+    return Candidate.scored(t, r, merger) if r.score >= c.score - margin else c
 
 
 def _crop(view: MapView, box: tuple[int, int, int, int]) -> MapView:

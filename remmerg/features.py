@@ -68,6 +68,14 @@ def map_view(grid: OccupancyGrid, resolution: float, pad: int = 8) -> MapView | 
     return MapView(warp_array(states, lat, sub, Rigid2D.identity(), fill=UNKNOWN), sub)
 
 
+def pair_views(a: OccupancyGrid, b: OccupancyGrid) -> tuple[MapView, MapView] | None:
+    """Both maps at the finer of their resolutions (:func:`map_view`); None when
+    either has no known cell."""
+    res = min(a.resolution, b.resolution)
+    va, vb = map_view(a, res), map_view(b, res)
+    return None if va is None or vb is None else (va, vb)
+
+
 def pool_view(view: MapView, f: int) -> MapView:
     """``view`` f times coarser: a cell is occupied if any of its f x f cells is, else
     free if any is free, else unknown (thin walls survive)."""
@@ -366,23 +374,21 @@ class FeatureMerger(LocalMerger):
     def _sharpen(self, va: MapView, vb: MapView, cands: list[Candidate],
                  evaluate: Callable[[Rigid2D], EvalResult]) -> list[Candidate]:
         """The best two promising candidates sharpened by full-resolution correlation."""
-        from .correlation import sharpen  # correlation builds on this module
+        from .correlation import sharpen_kept  # correlation builds on this module
 
         out = sorted(cands, key=lambda c: -c.score)
         for i, c in enumerate(out[:2]):
             if c.score >= 0.85:
-                t = sharpen(va, vb, [c.transform])[0]
-                r = evaluate(t)
-                keep = r.score >= c.score - self.sharpen_margin
-                out[i] = Candidate.scored(t, r, self.name) if keep else c
+                out[i] = sharpen_kept(va, vb, c, evaluate, self.sharpen_margin, self.name)
         return out
 
     def _propose(self, a: OccupancyGrid, b: OccupancyGrid,
                  options: MergeOptions) -> list[Candidate] | MergeResult:
-        res = min(a.resolution, b.resolution)
-        va, vb = map_view(a, res), map_view(b, res)
-        if va is None or vb is None:
+        views = pair_views(a, b)
+        if views is None:
             return MergeResult((), "a map has no known cells", self.name)
+        va, vb = views
+        res = va.lattice.resolution
         # Keypoints at a fixed metric scale: finer maps are pooled to about
         # feature_resolution, so a corner looks alike whatever the map's cell size.
         k = max(1, int(self.feature_resolution / res + 1e-9))
