@@ -82,3 +82,18 @@ def test_miss_table_says_why_each_merger_missed() -> None:
     assert "oracle (some single merger right on the map): 1/2 = 50.0%" in table
     assert "| features | 1 | 0 | 0 | 1 | 1 | 0 | 0 |" in table
     assert "| auto | 0 | 0 | 0 | 0 | 0 | 0 | 0 |" in table
+
+
+def test_ceiling_counts_pairs_whose_evalim_optimum_near_the_truth_is_off() -> None:
+    from remmerg.tools.bench_mergers import _ceiling_lines
+
+    recs = _records(True)
+    assert _ceiling_lines(recs, _cfg(("auto",)), 0.95) == ""  # records without the climb
+    for r, (cells, score) in zip(recs, ((0.6, 0.99), (3.1, 0.97), (0.0, 0.0)), strict=True):
+        r["climbed_cells"], r["climbed_score"] = cells, score
+    line = _ceiling_lines(recs, _cfg(("auto",)), 0.95)
+    # Of the 2 overlapping pairs, the first's optimum is on the truth, the second's
+    # 3.1 cells off while scoring 0.97: a forced false accept; the no-overlap pair
+    # is never one.
+    assert "within 2 cells on 1/2 = 50.0%" in line
+    assert "> 2 cells off on 1/3 = 33.3%" in line

@@ -11,6 +11,11 @@ under the true transform) over the smaller map's known cells.
 * false accept: the best candidate scores >= the threshold but is wrong (RMS
   displacement of b's known cells > 2 cells, or > 3 degrees), over all pairs,
   including those without true overlap.
+* ceiling: EvaLIM hill-climbed from the *true* transform (the local optimum a
+  perfect search would return near the truth). Where that optimum is itself more
+  than 2 cells off, no merger judged by EvaLIM can succeed on the pair, and one
+  that finds the optimum makes a false accept when it scores >= the threshold:
+  the maps' own noise (pose error, rasterisation at another yaw) sets the floor.
 
 Time: pairs of N x N cells for each ``--sizes`` N, cut from a world map resampled
 so that its known area spans about N / 0.6 cells; median over ``--reps``.
@@ -36,6 +41,7 @@ import cv2
 import numpy as np
 from remmerg.tools.common import shared_maps
 
+from remmerg.features import refine
 from remmerg.grid import UNKNOWN, Lattice, OccupancyGrid, warp_grid
 from remmerg.mapio import read_map
 from remmerg.merger import MergeOptions, MergeResult, available_mergers, get_merger
@@ -45,6 +51,8 @@ from .common import cli_entry
 from .dataset import make_fleet
 
 DEFAULT_MAPS = shared_maps()
+#: (cells, degrees) steps of the hill-climb from the truth (the ceiling).
+_CEILING_STEPS = ((2.0, 1.0), (1.0, 0.5), (0.5, 0.25))
 
 
 @dataclass(frozen=True)
@@ -120,12 +128,16 @@ def _pairs(cfg: BenchConfig) -> list[dict[str, Any]]:
                     truth = fleet.relative(na, nb)
                     ev = opts.evaluator(a, b).evaluate(truth)
                     known = min(a.known_count(), b.known_count())
+                    cell = max(a.resolution, b.resolution)
+                    top, top_ev = refine(opts.evaluator(a, b).evaluate, truth, cell,
+                                         steps=_CEILING_STEPS, max_moves=12)
                     rec: dict[str, Any] = {
                         "map": y.parent.name, "seed": seed, "a": na, "b": nb,
                         "cells_a": a.shape, "cells_b": b.shape,
                         "overlap": ev.overlap_cells / known if known else 0.0,
                         "truth_score": ev.score, "truth": truth.as_dict(),
-                        "cell": max(a.resolution, b.resolution),
+                        "cell": cell, "climbed_score": top_ev.score,
+                        "climbed_cells": _map_error(top, truth, b),
                         "b_centre": _known_centre(b), "mergers": {}}
                     for name in cfg.mergers:
                         t0, c0 = time.perf_counter(), time.process_time()
@@ -204,6 +216,20 @@ def _miss_table(recs: list[dict[str, Any]], cfg: BenchConfig, threshold: float) 
     return "\n".join(lines)
 
 
+def _ceiling_lines(recs: list[dict[str, Any]], cfg: BenchConfig, threshold: float) -> str:
+    """What EvaLIM itself allows: its optimum nearest the truth, on the map."""
+    if not all("climbed_cells" in r for r in recs):
+        return ""
+    big = [r for r in recs if r["overlap"] >= cfg.min_overlap]
+    near = sum(r["climbed_cells"] <= 2.0 for r in big)
+    forced = sum(1 for r in recs if r["overlap"] > 0 and r["climbed_cells"] > 2.0
+                 and r["climbed_score"] >= threshold)
+    return (f"ceiling: EvaLIM's optimum nearest the truth is within 2 cells on "
+            f"{_frac(near, len(big))} of the pairs with overlap >= {cfg.min_overlap:.0%}; "
+            f"it scores >= {threshold:.2f} yet lies > 2 cells off on {_frac(forced, len(recs))} "
+            f"of all pairs (false accepts for a merger that finds EvaLIM's optimum)")
+
+
 def _ratio_lines(recs: list[dict[str, Any]], names: tuple[str, ...]) -> list[str]:
     """auto's mean time over the fastest single merger's, wall-clock and CPU."""
     singles = [n for n in names if n != "auto"]
@@ -248,7 +274,8 @@ def _timing_pair(world: OccupancyGrid, n: int) -> tuple[OccupancyGrid, Occupancy
     res = world.resolution
     h, w = world.shape
     centre = np.array([w / 2, h / 2]) * res
-    pa = Rigid2D(*(centre - n * res / 2), 0.0)
+    x0, y0 = centre - n * res / 2
+    pa = Rigid2D(float(x0), float(y0), 0.0)
     a = warp_grid(world, pa.inverse(), Lattice((n, n), res))
     yaw = math.radians(47.0)
     shift = np.array([0.3, 0.2]) * n * res
@@ -362,6 +389,8 @@ def run(cfg: BenchConfig) -> int:
         print()
         print(_miss_table(recs, cfg, threshold))
         print()
+        print(_ceiling_lines(recs, cfg, threshold))
+        print()
         print(analyse(recs, cfg, threshold))
         return 0
     if cfg.seeds > 0:
@@ -369,6 +398,8 @@ def run(cfg: BenchConfig) -> int:
         print(_accuracy_table(recs, cfg, threshold))
         print()
         print(_miss_table(recs, cfg, threshold))
+        print()
+        print(_ceiling_lines(recs, cfg, threshold))
         if cfg.records is not None:
             cfg.records.write_text(json.dumps(recs, default=str))
         if len(recs[0]["mergers"]) > 1:
