@@ -8,12 +8,17 @@ through, and they are always of two kinds (docs/bench/pair.md, merge.md):
   period of a repeated structure (warehouse aisles, rows of identical offices),
   scoring as well as the truth: EvaLIM cannot tell them apart, so neither can we;
 * **thin overlaps** -- two maps that share a few metres of corridor fit
-  somewhere, and a small overlap fits well by chance.
+  somewhere, and a small overlap fits well by chance;
+* **degenerate overlaps** -- the walls the maps share all run one way (a stretch
+  of corridor, the long side of a row of shelves), so nothing holds the placement
+  along them and a small feature that repeats (pillars, shelf bays) decides it.
 
 So a candidate at or above the threshold is *refused* (not rejected: the pair is
 tried again when its maps change) when a distinct placement scores within
 ``ambiguity`` of it, or when the maps share less than ``accept_overlap`` of the
-smaller map's known cells. Rival placements are the merger's other candidates,
+smaller map's known cells, or when the shared walls constrain the placement in
+one direction only (:func:`remmerg.constraint.constraint_ratio` below
+``min_constraint``). Rival placements are the merger's other candidates,
 and *probes* of the winner built by :mod:`remmerg.rivals` (half-turn about the
 overlap, shifts by the first map's repeat vectors), which a merger returning one
 consensus placement never scores.
@@ -28,6 +33,7 @@ import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
+from .constraint import constraint_ratio
 from .evalim import EvalResult
 from .features import refine
 from .grid import OccupancyGrid
@@ -35,7 +41,7 @@ from .merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merger
 from .rivals import probe_rival
 from .transform import Rigid2D
 
-__all__ = ["AcceptRule", "Verdict", "best_rival", "guard", "judge", "probe_score"]
+__all__ = ["AcceptRule", "Verdict", "best_rival", "guard", "judge", "pinned", "probe_score"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,7 +57,9 @@ class AcceptRule:
     rivals) when another merger produced the best -- one returning a single
     consensus placement offers no rival of its own; ``margin_overlap``: below this
     overlap share the ambiguity margin grows as ``ambiguity * margin_overlap /
-    overlap`` (less shared map, less evidence: a clearer win is asked; 0: fixed).
+    overlap`` (less shared map, less evidence: a clearer win is asked; 0: fixed);
+    ``min_constraint``: the least ratio of the weaker to the stronger direction in
+    which the shared walls pin the placement (:mod:`remmerg.constraint`; 0: no test).
     """
 
     threshold: float = DEFAULT_THRESHOLD
@@ -65,16 +73,17 @@ class AcceptRule:
     rival_overlap: float = 0.2
     rival_mergers: tuple[str, ...] = ("hough",)
     margin_overlap: float = 0.0
+    min_constraint: float = 0.25
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
         """The thesis's rule: the bare threshold, no guard."""
         return cls(threshold=threshold, ambiguity=0.0, accept_overlap=0.0, probe_rivals=False,
-                   rival_mergers=())
+                   rival_mergers=(), min_constraint=0.0)
 
     @property
     def guarded(self) -> bool:
-        return self.ambiguity > 0 or self.accept_overlap > 0
+        return self.ambiguity > 0 or self.accept_overlap > 0 or self.min_constraint > 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -208,4 +217,21 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
             rival = probed
     frac = best.overlap_cells / smaller
     note, refusal = guard(best.score, rival, frac, rule)
+    if not refusal:
+        note, refusal = pinned(a, b, best.transform, rule, note)
     return Verdict(not refusal, best.score, rule.threshold, rival, frac, refusal, note)
+
+
+def pinned(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, rule: AcceptRule,
+           note: str = "") -> tuple[str, str]:
+    """(note, refusal) of the degeneracy test (:mod:`remmerg.constraint`) for b
+    placed in a by ``t``: ``note`` extended with the constraint ratio, refusal
+    "" unless the ratio is below ``rule.min_constraint`` (0: no test)."""
+    if rule.min_constraint <= 0:
+        return note, ""
+    ratio, _ = constraint_ratio(a, b, t)
+    note += f"{'; ' if note else ''}constraint {ratio:.2f}"
+    if ratio >= rule.min_constraint:
+        return note, ""
+    return note, (f"degenerate overlap: the shared walls pin the placement in one "
+                  f"direction only (constraint {ratio:.2f} < {rule.min_constraint:.2f})")

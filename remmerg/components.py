@@ -14,7 +14,7 @@ import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from .acceptance import Verdict, best_rival, guard
+from .acceptance import Verdict, best_rival, guard, pinned
 from .events import Event
 from .transform import Rigid2D
 
@@ -85,6 +85,8 @@ def attempt_component(eng: Engine, x: str, y: str, sub: str, sig: str,
     rival = best_rival([(p[0], p[1]) for p in placed], best[0], dist=dist, angle=angle)
     smaller = max(1, min(eng.render(y).known_count(), eng.render(x).known_count()))
     more, refusal = guard(best[1], rival, best[2] / smaller, rule) if rule.guarded else ("", "")
+    if not refusal and best[1] >= thr:
+        more, refusal = pinned(eng.render(y), eng.render(x), best[0], rule, more)
     verdict = Verdict(not refusal and best[1] >= thr, best[1], thr, rival, best[2] / smaller,
                       refusal, more)
     return eng._decide(y, x, best[0], best[1], thr,

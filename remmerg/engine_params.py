@@ -47,10 +47,12 @@ class EngineParams:
     pair of top-level items has been attempted on its current data, a top-level item
     against the parts of another (thesis 5.3.3's proposal; off by default).
 
-    Two acceptance guards are not in the thesis (set both to 0 for its rule): a
+    Three acceptance guards are not in the thesis (set all to 0 for its rule): a
     passing candidate is refused when a distinct placement (beyond ``rival_cells``
-    cells or ``rival_degrees``) scores within ``ambiguity`` of it, or when the maps
-    share less than ``accept_overlap`` of the smaller map's known cells. Refused is
+    cells or ``rival_degrees``) scores within ``ambiguity`` of it, when the maps
+    share less than ``accept_overlap`` of the smaller map's known cells, or when
+    the walls they share pin the placement in one direction only (the weaker
+    direction's share below ``min_constraint``; :mod:`remmerg.constraint`). Refused is
     not rejected: the pair is tried again when its maps change. Besides the
     merger's own candidates, the ambiguity guard scores *probes* of the winning
     transform (``probe_rivals``: half-turn about the overlap, shifts by the left
@@ -92,6 +94,7 @@ class EngineParams:
     probe_periods: int = 2
     probe_fits: int = 0
     margin_overlap: float = 0.0
+    min_constraint: float = 0.25
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
     reject_cells: float = 1.5
@@ -126,6 +129,7 @@ class EngineParams:
                           probe_periods=self.probe_periods, probe_fits=self.probe_fits,
                           rival_cells=self.rival_cells, rival_mergers=self.rival_mergers,
                           margin_overlap=self.margin_overlap,
+                          min_constraint=self.min_constraint,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 
     def merge_options(self) -> MergeOptions:

@@ -143,6 +143,7 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> F
                           accept_overlap=args.accept_overlap, probe_rivals=not args.no_probe,
                           rival_mergers=tuple(args.rival_mergers), probe_fits=args.probe_fits,
                           recheck_guard=args.recheck_guard, margin_overlap=args.margin_overlap,
+                          min_constraint=args.min_constraint,
                           rival_overlap=args.rival_overlap,
                           recheck_refine=not args.no_retune)
     eng = Engine(params)
@@ -351,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
                    metavar="G", help="judge a passing hypothesis again by the acceptance rule "
                    "each time its maps grew by G of their known cells "
                    f"(default {EngineParams().recheck_guard}; 0: never)")
+    p.add_argument("--min-constraint", type=float, default=EngineParams().min_constraint,
+                   help="refuse placements whose shared walls pin them in one direction only "
+                        f"(default {EngineParams().min_constraint}; 0: no test)")
     p.add_argument("--margin-overlap", type=float, default=EngineParams().margin_overlap,
                    metavar="F", help="below this overlap share the ambiguity margin grows as "
                    f"1/overlap (default {EngineParams().margin_overlap}; 0: fixed margin)")
@@ -386,6 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"merger {args.merger}, adaptive {args.adaptive}, component merging "
           f"{args.component_merging}, keep margin {args.keep_margin}, "
           f"ambiguity {args.ambiguity}, accept overlap {args.accept_overlap}, "
+          f"min constraint {args.min_constraint}, "
           f"rival probes {not args.no_probe} (other fits {args.probe_fits}), re-judge at growth {args.recheck_guard}, rival mergers {args.rival_mergers}, "
           f"rival overlap {args.rival_overlap}, retune {not args.no_retune}, "
           f"{args.stages} stages x {args.steps} steps, duration {args.duration:.0f} s\n")

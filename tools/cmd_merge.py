@@ -174,7 +174,8 @@ def parse_config(argv: list[str] | None) -> MergeConfig:
     params = EngineParams(hset=a.hset, d_max=a.dmax, threshold=a.threshold, adaptive=a.adaptive,
                           component_merging=a.component_merging, t_max=a.t_max,
                           merger=merger, seed=a.seed, ambiguity=a.ambiguity,
-                          accept_overlap=a.accept_overlap, recheck_guard=a.recheck_guard)
+                          accept_overlap=a.accept_overlap, min_constraint=a.min_constraint,
+                          recheck_guard=a.recheck_guard)
     return MergeConfig(robots, a.steps, params, a.out, a.log, a.json, a.quiet)
 
 

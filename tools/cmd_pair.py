@@ -5,8 +5,9 @@ Proposes up to ``--hset`` rigid transforms placing map B in map A's world frame
 first. The best is accepted when its score reaches ``--threshold`` and the
 project's acceptance guards (:mod:`remmerg.acceptance`, the same rule as the
 engine's) do not refuse it: no distinct placement scoring within ``--ambiguity``
-of it, an overlap of at least ``--accept-overlap`` of the smaller map.
-``--ambiguity 0 --accept-overlap 0`` is the thesis's bare threshold.
+of it, an overlap of at least ``--accept-overlap`` of the smaller map, shared
+walls that pin the placement in every direction (``--min-constraint``).
+``--ambiguity 0 --accept-overlap 0 --min-constraint 0`` is the thesis's bare threshold.
 """
 
 from __future__ import annotations
@@ -65,10 +66,11 @@ class PairConfig:
     quiet: bool = False
     ambiguity: float = AcceptRule().ambiguity
     accept_overlap: float = AcceptRule().accept_overlap
+    min_constraint: float = AcceptRule().min_constraint
 
     def rule(self) -> AcceptRule:
         return AcceptRule(threshold=self.threshold, ambiguity=self.ambiguity,
-                          accept_overlap=self.accept_overlap)
+                          accept_overlap=self.accept_overlap, min_constraint=self.min_constraint)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,8 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
             "first. The best is accepted when its score reaches the threshold and no\n"
             "acceptance guard refuses it: a distinct placement (other candidates, the\n"
             "half-turn, shifts by the map's repeat period) scoring within AMBIGUITY of\n"
-            "it, or an overlap below ACCEPT_OVERLAP of the smaller map (the engine's\n"
-            "rule; --ambiguity 0 --accept-overlap 0 is the thesis's bare threshold).\n\n"
+            "it, an overlap below ACCEPT_OVERLAP of the smaller map, or shared walls\n"
+            "that all run one way (a corridor: constraint below MIN_CONSTRAINT). This\n"
+            "is the engine's rule; --ambiguity 0 --accept-overlap 0 --min-constraint 0\n"
+            "is the thesis's bare threshold.\n\n"
             "Mergers: hough (Carpin's Hough spectrum, the thesis's), the others the\n"
             "project has, and auto (every merger's candidates pooled, EvaLIM decides)."),
         epilog=(
@@ -128,7 +132,7 @@ def parse_config(argv: list[str] | None) -> PairConfig:
     if merger not in available_mergers():
         raise UsageError(f"unknown merger {merger!r}; available: {', '.join(available_mergers())}")
     return PairConfig(a.map_a, a.map_b, a.hset, a.dmax, a.threshold, merger, a.time_budget,
-                      a.json, a.quiet, a.ambiguity, a.accept_overlap)
+                      a.json, a.quiet, a.ambiguity, a.accept_overlap, a.min_constraint)
 
 
 def run(config: PairConfig) -> tuple[MergeResult, Verdict]:

@@ -42,7 +42,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def add_guard_options(p: argparse.ArgumentParser) -> None:
-    """``--ambiguity`` and ``--accept-overlap``: the guards of the acceptance rule
+    """``--ambiguity``, ``--accept-overlap`` and ``--min-constraint``: the guards of the acceptance rule
     (:class:`remmerg.acceptance.AcceptRule`), shared by ``pair`` and ``merge``."""
     from remmerg.acceptance import AcceptRule
 
@@ -53,11 +53,16 @@ def add_guard_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--accept-overlap", type=float, default=rule.accept_overlap, metavar="F",
                    help="refuse a placement whose maps share less than F of the smaller map's "
                         f"known cells (default {rule.accept_overlap}; 0: the thesis's rule)")
+    p.add_argument("--min-constraint", type=float, default=rule.min_constraint, metavar="C",
+                   help="refuse a placement whose shared walls pin it in one direction only: "
+                        "the weaker direction's share of the wall evidence below C (a stretch "
+                        f"of corridor; default {rule.min_constraint}; 0: the thesis's rule)")
 
 
 def check_guard_options(a: argparse.Namespace) -> None:
     """UsageError unless the guard options of :func:`add_guard_options` lie in [0, 1]."""
-    for flag, v in (("--ambiguity", a.ambiguity), ("--accept-overlap", a.accept_overlap)):
+    for flag, v in (("--ambiguity", a.ambiguity), ("--accept-overlap", a.accept_overlap),
+                    ("--min-constraint", a.min_constraint)):
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
             raise UsageError(f"{flag} must lie in [0, 1], got {v}")
 

@@ -1,0 +1,91 @@
+"""How firmly does an overlap pin a placement? The degeneracy test of a merge.
+
+A placement of map B on map A is fixed by the walls the two maps share: each
+matched wall point says "not across me", along its normal. If every matched
+wall is parallel -- the overlap is a stretch of corridor, or the long side of a
+row of shelves -- nothing holds B along the walls, and the score hardly changes
+when B slides: whatever small feature happened to line up (a pillar, a door
+frame, a repeat of the shelf pattern) decides the place, and on a repeated
+structure it can pick the wrong repeat with a score as high as a right merge.
+This is the aperture problem of scan matching; laser odometry calls it
+degeneracy and measures it by the eigenvalues of the problem's information
+matrix.
+
+:func:`constraint_ratio` does the same for a map merge. It takes B's occupied
+cells placed by the transform, keeps those that land on one of A's walls
+(within ``tol_cells``), reads the local orientation of A's walls there (the
+structure tensor of A's occupancy, each point weighted alike) and returns the
+ratio of the smaller to the larger eigenvalue of their sum (``sum n n^T`` for
+clean walls): about 0.5 to 1 when the shared walls run in several directions (rooms, corners,
+junctions), near 0 when they all run one way. The acceptance rule
+(:mod:`remmerg.acceptance`, ``AcceptRule.min_constraint``) refuses a placement
+whose ratio is below its floor; the pair is tried again when its maps grow,
+and a grown overlap that takes in a corner passes.
+
+Pure numpy + OpenCV; a few milliseconds (the work is on a crop of A around B).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .grid import OCCUPIED, OccupancyGrid
+from .transform import Rigid2D
+
+__all__ = ["constraint_ratio"]
+
+#: Occupied cells of B sampled (a large map has many).
+_SAMPLES = 20000
+#: Cells of margin kept around B's placed walls when cropping A.
+_MARGIN = 8
+#: Gaussian sigma (cells) of the smoothing that turns A's walls into normals.
+_SIGMA = 2.0
+
+
+def constraint_ratio(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, *,
+                     tol_cells: float = 1.5) -> tuple[float, int]:
+    """(ratio, matched): how evenly the walls shared by ``a`` and ``b`` (placed by
+    ``t``) constrain the placement in every direction, and how many wall points
+    matched.
+
+    ``ratio`` is the smaller over the larger eigenvalue of the summed structure
+    tensors (unit trace) of A's walls at B's matched wall points: 1 for walls in
+    all directions alike, 0 for walls all parallel (or fewer than 3 matched points).
+    """
+    rb, cb = np.nonzero(b.states() == OCCUPIED)
+    if rb.size == 0:
+        return 0.0, 0
+    step = max(1, rb.size // _SAMPLES)
+    rc = a.lattice.world_to_cell(t.apply(b.lattice.cell_to_world(rb[::step], cb[::step])))
+    rc = rc[a.lattice.contains(rc)]
+    if len(rc) < 3:
+        return 0.0, 0
+    r0, c0 = np.maximum(rc.min(axis=0) - _MARGIN, 0)
+    r1, c1 = np.minimum(rc.max(axis=0) + _MARGIN + 1, a.shape)
+    occ = a.states()[r0:r1, c0:c1] == OCCUPIED
+    if not occ.any():
+        return 0.0, 0
+    rc = rc - (r0, c0)
+    dist = cv2.distanceTransform((~occ).astype(np.uint8), cv2.DIST_L2, 3)
+    rc = rc[dist[rc[:, 0], rc[:, 1]] <= tol_cells]
+    if len(rc) < 3:
+        return 0.0, len(rc)
+    # Local wall orientation: the structure tensor of A's walls (outer products of
+    # the occupancy gradient, averaged over _SIGMA) at each matched point, each
+    # point weighted alike (unit trace). On a wall's centre line the gradient
+    # itself vanishes; its outer products on both sides still give the normal.
+    img = cv2.GaussianBlur(occ.astype(np.float32), (0, 0), 1.0)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    rows, cols = rc[:, 0], rc[:, 1]
+    jxx, jxy, jyy = (cv2.GaussianBlur(m, (0, 0), _SIGMA)[rows, cols]
+                     for m in (gx * gx, gx * gy, gy * gy))
+    tr = jxx + jyy
+    ok = tr > 1e-9
+    if ok.sum() < 3:
+        return 0.0, len(rc)
+    s = np.array([[np.sum(jxx[ok] / tr[ok]), np.sum(jxy[ok] / tr[ok])],
+                  [np.sum(jxy[ok] / tr[ok]), np.sum(jyy[ok] / tr[ok])]])
+    lo, hi = np.linalg.eigvalsh(s)
+    return (float(max(lo, 0.0) / hi) if hi > 0 else 0.0), len(rc)
