@@ -33,7 +33,7 @@ import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
-from .constraint import constraint_ratio
+from .constraint import DEFAULT_MIN_CONSTRAINT, constraint_ratio
 from .evalim import EvalResult
 from .features import refine
 from .grid import OccupancyGrid
@@ -73,7 +73,7 @@ class AcceptRule:
     rival_overlap: float = 0.2
     rival_mergers: tuple[str, ...] = ("hough",)
     margin_overlap: float = 0.0
-    min_constraint: float = 0.25
+    min_constraint: float = DEFAULT_MIN_CONSTRAINT
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:

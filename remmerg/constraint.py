@@ -33,7 +33,15 @@ import numpy as np
 from .grid import OCCUPIED, OccupancyGrid
 from .transform import Rigid2D
 
-__all__ = ["constraint_ratio"]
+__all__ = ["DEFAULT_MIN_CONSTRAINT", "constraint_ratio"]
+
+#: The acceptance rule's floor on the ratio (``AcceptRule.min_constraint``): the
+#: weaker direction must hold at least a fifth of the stronger's wall evidence.
+#: On the dev fleets' pairs the one gross merge that survived the other guards
+#: (a shelf-row corridor, 7.5 m along) scored 0.14, right merges 0.17 and up (all
+#: but 2 of 85 above 0.2), the unit tests' hall 0.23 (docs/bench/merge.md, round 4):
+#: a safety net for corridor-only overlaps, not a proof.
+DEFAULT_MIN_CONSTRAINT = 0.2
 
 #: Occupied cells of B sampled (a large map has many).
 _SAMPLES = 20000

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from .acceptance import AcceptRule
+from .constraint import DEFAULT_MIN_CONSTRAINT
 from .evalim import (
     DEFAULT_D_MAX,
     DEFAULT_MIN_OVERLAP,
@@ -94,7 +95,7 @@ class EngineParams:
     probe_periods: int = 2
     probe_fits: int = 0
     margin_overlap: float = 0.0
-    min_constraint: float = 0.25
+    min_constraint: float = DEFAULT_MIN_CONSTRAINT
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
     reject_cells: float = 1.5

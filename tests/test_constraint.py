@@ -125,3 +125,19 @@ def test_the_engine_waits_for_the_junction_then_merges():
             break
     (h,) = engine.tree.hypotheses.values()
     assert h.transform.close_to(truth, dist=0.05, angle=0.01)
+
+
+def test_component_merging_applies_the_same_test():
+    from remmerg.engine import Engine, EngineParams
+    from tests.test_engine import SmallOnlyMerger, crop
+
+    engine = Engine(EngineParams(merger="small", min_overlap=700, component_merging=True),
+                    SmallOnlyMerger())
+    engine.update_map("A", crop("A", 20, 65), 0)
+    engine.update_map("B", crop("B", 40, 85), 0)
+    engine.iterate()
+    engine.update_map("C", crop("C", 65, 120), 0)  # shares only horizontal walls with B
+    events = [e for _ in range(6) for e in engine.iterate()]
+    assert engine.summary()["largest"] == 2
+    assert any(e.kind == "fail" and (e.merger or "").endswith("+component")
+               and "degenerate overlap" in (e.reason or "") for e in events)

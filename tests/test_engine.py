@@ -347,7 +347,10 @@ def test_a_rejected_proposal_is_released_when_new_data_supports_it(recheck):
 
 
 def test_component_merging_escapes_a_deadlock():
-    engine = Engine(EngineParams(merger="small", min_overlap=700, component_merging=True),
+    # C shares only horizontal walls with B (a degenerate overlap, refused by the
+    # constraint guard: tests/test_constraint.py); here the escape itself is tested.
+    engine = Engine(EngineParams(merger="small", min_overlap=700, component_merging=True,
+                                 min_constraint=0.0),
                     SmallOnlyMerger())
     engine.update_map("A", crop("A", 20, 65), 0)
     engine.update_map("B", crop("B", 40, 85), 0)

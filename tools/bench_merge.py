@@ -11,7 +11,9 @@ A hypothesis <A, B, T> is incorrect when, at the centroid of B's known cells, T
 and the true transform (from the dataset's truth) differ by more than
 ``--tol-cells`` cells, or their yaws by more than ``--tol-deg`` degrees; "gross"
 counts those off by more than 10 cells or 10 degrees (wrong merges, as opposed to
-a few cells of the robots' own odometry drift).
+a few cells of the robots' own odometry drift). "Largest right" counts only the
+maps placed right relative to each other (joined through hypotheses that are not
+gross-wrong): a wrong merge adds to "largest", never to it.
 
 Part 2, speed: one engine iteration for 16 robots with maps of 1000 x 1000 cells
 (windows of the largest world in random frames): a full tree re-evaluated after
@@ -50,6 +52,7 @@ class FleetResult:
     robots: int
     seed: int
     largest: int = 0
+    largest_right: int = 0
     final_hyps: int = 0
     incorrect: int = 0
     gross: int = 0
@@ -66,6 +69,10 @@ class FleetResult:
     @property
     def largest_pct(self) -> float:
         return 100.0 * self.largest / self.robots
+
+    @property
+    def largest_right_pct(self) -> float:
+        return 100.0 * self.largest_right / self.robots
 
     @property
     def rejected_pct(self) -> float:
@@ -106,6 +113,25 @@ class Judge:
         d, a = self.error(left_map, right_map, t)
         lim = (10.0, 10.0) if gross else self.tol
         return d > lim[0] or a > lim[1]
+
+
+def largest_right(names: list[str], right_links: list[tuple[str, str]]) -> int:
+    """Largest set of maps placed right relative to each other: maps joined through
+    hypotheses that are not gross-wrong (each links its two sides' leftmost maps,
+    whose frames its transform relates)."""
+    parent = {n: n for n in names}
+
+    def find(n: str) -> str:
+        while parent[n] != n:
+            n = parent[n]
+        return n
+
+    for a, b in right_links:
+        parent[find(a)] = find(b)
+    sizes: dict[str, int] = {}
+    for n in names:
+        sizes[find(n)] = sizes.get(find(n), 0) + 1
+    return max(sizes.values()) if sizes else 0
 
 
 def oracle_largest(fleet: Any, params: EngineParams) -> int:
@@ -171,12 +197,17 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> F
     summary = eng.summary()
     res.largest = summary["largest"]
     res.final_hyps = len(summary["hypotheses"])
+    links = []
     for h in summary["hypotheses"]:
         lm, rm = eng.tree.leftmost(h["left"]), eng.tree.leftmost(h["right"])
         t = Rigid2D(h["x"], h["y"], h["yaw"])
         res.incorrect += judge.wrong(lm, rm, t)
-        res.gross += judge.wrong(lm, rm, t, gross=True)
+        gross = judge.wrong(lm, rm, t, gross=True)
+        res.gross += gross
+        if not gross:
+            links.append((lm, rm))
         res.worst_err_cells = max(res.worst_err_cells, judge.error(lm, rm, t)[0])
+    res.largest_right = largest_right(sorted(fleet.maps), links)
     return res
 
 
@@ -311,18 +342,21 @@ def pair_acceptance(cache: Path, seeds: list[str], merger: str) -> dict[str, dic
 
 
 def print_quality(rows: list[FleetResult]) -> None:
-    print("| world | robots | largest | oracle | largest % | final hyps | incorrect (>3 cells/3 deg) "
+    print("| world | robots | largest | oracle | largest % | largest right % | final hyps "
+          "| incorrect (>3 cells/3 deg) "
           "| gross (>10) | accepted ever | deleted (rejected %) | wrong accepted / deleted "
           "| time s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r.world} | {r.robots} | {r.largest} | {r.oracle} | {r.largest_pct:.1f} | {r.final_hyps} "
+        print(f"| {r.world} | {r.robots} | {r.largest} | {r.oracle} | {r.largest_pct:.1f} "
+              f"| {r.largest_right_pct:.1f} | {r.final_hyps} "
               f"| {r.incorrect} | {r.gross} | {r.accepted} | {r.deleted} ({r.rejected_pct:.1f}) "
               f"| {r.wrong_accepted} / {r.wrong_deleted} | {r.seconds:.1f} |")
     n = len(rows)
     if n:
         print(f"| **mean** | {sum(r.robots for r in rows) / n:.1f} | | | "
-              f"**{sum(r.largest_pct for r in rows) / n:.1f}** | | "
+              f"**{sum(r.largest_pct for r in rows) / n:.1f}** | "
+              f"**{sum(r.largest_right_pct for r in rows) / n:.1f}** | | "
               f"{sum(r.incorrect_pct for r in rows) / n:.1f} % | {sum(r.gross for r in rows)} | "
               f"| {sum(r.rejected_pct for r in rows) / n:.1f} % | | "
               f"{sum(r.seconds for r in rows) / n:.1f} |")
