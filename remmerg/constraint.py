@@ -22,10 +22,13 @@ junctions), near 0 when they all run one way. The acceptance rule
 whose ratio is below its floor; the pair is tried again when its maps grow,
 and a grown overlap that takes in a corner passes.
 
-Pure numpy + OpenCV; a few milliseconds (the work is on a crop of A around B).
+Pure numpy + OpenCV; a few milliseconds (a dilation and a gradient on a crop of A
+around B, the tensors at the matched points only).
 """
 
 from __future__ import annotations
+
+import math
 
 import cv2
 import numpy as np
@@ -49,6 +52,8 @@ _SAMPLES = 20000
 _MARGIN = 8
 #: Gaussian sigma (cells) of the smoothing that turns A's walls into normals.
 _SIGMA = 2.0
+#: Matched points whose wall orientation is read (evenly spaced among them).
+_TENSOR_POINTS = 1000
 
 
 def constraint_ratio(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, *,
@@ -75,25 +80,37 @@ def constraint_ratio(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, *,
     if not occ.any():
         return 0.0, 0
     rc = rc - (r0, c0)
-    dist = cv2.distanceTransform((~occ).astype(np.uint8), cv2.DIST_L2, 3)
-    rc = rc[dist[rc[:, 0], rc[:, 1]] <= tol_cells]
-    if len(rc) < 3:
-        return 0.0, len(rc)
+    # Matched: within tol_cells of one of A's wall cells (a dilation by that disk).
+    k = int(tol_cells)
+    yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
+    disk = (np.hypot(yy, xx) <= tol_cells).astype(np.uint8)
+    near = cv2.dilate(occ.astype(np.uint8), disk)
+    rc = rc[near[rc[:, 0], rc[:, 1]] > 0]
+    matched = len(rc)
+    if matched < 3:
+        return 0.0, matched
     # Local wall orientation: the structure tensor of A's walls (outer products of
-    # the occupancy gradient, averaged over _SIGMA) at each matched point, each
-    # point weighted alike (unit trace). On a wall's centre line the gradient
+    # the occupancy gradient, Gaussian-averaged over _SIGMA) at each matched point,
+    # each point weighted alike (unit trace). On a wall's centre line the gradient
     # itself vanishes; its outer products on both sides still give the normal.
+    # Computed at (at most _TENSOR_POINTS of) the points only, not over the crop.
+    rc = rc[np.linspace(0, matched - 1, min(matched, _TENSOR_POINTS)).astype(np.int64)]
     img = cv2.GaussianBlur(occ.astype(np.float32), (0, 0), 1.0)
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
-    rows, cols = rc[:, 0], rc[:, 1]
-    jxx, jxy, jyy = (cv2.GaussianBlur(m, (0, 0), _SIGMA)[rows, cols]
-                     for m in (gx * gx, gx * gy, gy * gy))
+    h = int(math.ceil(2 * _SIGMA))  # the window: +/- 2 sigma
+    pad = cv2.copyMakeBorder(img, h + 1, h + 1, h + 1, h + 1, cv2.BORDER_REFLECT_101)
+    gx = cv2.Sobel(pad, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(pad, cv2.CV_32F, 0, 1, ksize=3)
+    dy, dx = np.mgrid[-h:h + 1, -h:h + 1]
+    w = np.exp(-(dy * dy + dx * dx) / (2 * _SIGMA ** 2)).ravel()
+    rows = (rc[:, 0, None] + h + 1 + dy.ravel()[None])  # (points, window)
+    cols = (rc[:, 1, None] + h + 1 + dx.ravel()[None])
+    px, py = gx[rows, cols], gy[rows, cols]
+    jxx, jxy, jyy = (px * px) @ w, (px * py) @ w, (py * py) @ w
     tr = jxx + jyy
     ok = tr > 1e-9
     if ok.sum() < 3:
-        return 0.0, len(rc)
+        return 0.0, matched
     s = np.array([[np.sum(jxx[ok] / tr[ok]), np.sum(jxy[ok] / tr[ok])],
                   [np.sum(jxy[ok] / tr[ok]), np.sum(jyy[ok] / tr[ok])]])
     lo, hi = np.linalg.eigvalsh(s)
-    return (float(max(lo, 0.0) / hi) if hi > 0 else 0.0), len(rc)
+    return (float(max(lo, 0.0) / hi) if hi > 0 else 0.0), matched
