@@ -115,8 +115,8 @@ class Judge:
         return d > lim[0] or a > lim[1]
 
 
-def largest_right(names: list[str], right_links: list[tuple[str, str]]) -> int:
-    """Largest set of maps placed right relative to each other: maps joined through
+def largest_connected(names: list[str], right_links: list[tuple[str, str]]) -> int:
+    """Largest set of ``names`` connected by ``right_links``: e.g. maps joined through
     hypotheses that are not gross-wrong (each links its two sides' leftmost maps,
     whose frames its transform relates)."""
     parent = {n: n for n in names}
@@ -138,23 +138,11 @@ def oracle_largest(fleet: Any, params: EngineParams) -> int:
     """Largest set of maps connected by pairs whose *true* transform scores at or
     above the threshold on the final maps: what pairwise merging could reach."""
     names = sorted(fleet.maps)
-    parent = {n: n for n in names}
-
-    def find(n: str) -> str:
-        while parent[n] != n:
-            n = parent[n]
-        return n
-
     opts = params.merge_options()
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            t = fleet.truth[a].inverse() @ fleet.truth[b]
-            if opts.evaluator(fleet.maps[a], fleet.maps[b]).evaluate(t).score >= params.threshold:
-                parent[find(a)] = find(b)
-    sizes: dict[str, int] = {}
-    for n in names:
-        sizes[find(n)] = sizes.get(find(n), 0) + 1
-    return max(sizes.values())
+    links = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]
+             if opts.evaluator(fleet.maps[a], fleet.maps[b]).evaluate(
+                 fleet.truth[a].inverse() @ fleet.truth[b]).score >= params.threshold]
+    return largest_connected(names, links)
 
 
 def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> FleetResult:
@@ -207,7 +195,7 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> F
         if not gross:
             links.append((lm, rm))
         res.worst_err_cells = max(res.worst_err_cells, judge.error(lm, rm, t)[0])
-    res.largest_right = largest_right(sorted(fleet.maps), links)
+    res.largest_right = largest_connected(sorted(fleet.maps), links)
     return res
 
 
