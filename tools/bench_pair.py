@@ -324,7 +324,7 @@ def format_report(rows: list[PairRow], timing: list[dict[str, object]], threshol
             f"{m['median_ms']:.0f} | {m['max_ms']:.0f} | {m['median_cpu_ms']:.0f} |")  # type: ignore[index]
     u = s["rule"]  # type: ignore[assignment]
     lines += ["", f"The acceptance rule (remmerg.acceptance: threshold {threshold}, ambiguity and "
-              "overlap guards, rival probes) on the same results:", "",
+              "overlap guards, the constraint test, rival probes) on the same results:", "",
               "| rule | right and accepted (overlap >= 30 %) | right but refused | false accepts "
               "(all pairs) | of them gross | wrong and refused | rule median ms |",
               "|---|---|---|---|---|---|---|",
