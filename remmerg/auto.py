@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -35,6 +35,7 @@ import numpy as np
 from .correlation import sharpen_kept
 from .features import pair_views
 from .grid import OccupancyGrid
+from .hough import HoughMerger, HoughParams
 from .merger import (
     Candidate,
     LocalMerger,
@@ -46,11 +47,20 @@ from .merger import (
 )
 from .transform import Rigid2D
 
-__all__ = ["AutoMerger", "DEFAULT_ORDER", "sharpen_best"]
+__all__ = ["AutoMerger", "DEFAULT_MEMBERS", "DEFAULT_ORDER", "sharpen_best"]
 
 #: Cheapest first (``tools/bench mergers``, docs/bench/mergers.md): with its
 #: correlation sharpening, features first also found more pairs than hough first.
 DEFAULT_ORDER = ("features", "hough")
+
+#: How auto builds some of its members (others: ``get_merger(name)``). Hough runs
+#: without its own chamfer polish of every candidate: auto sharpens the pooled
+#: best anyway (:func:`sharpen_best`), and the polish was a third of Hough's time.
+#: On the fleet pairs of docs/bench/mergers.md (round 4) auto placed the same or
+#: one more pair with one false accept fewer, at 20-28 % less CPU time.
+DEFAULT_MEMBERS: dict[str, Callable[[], LocalMerger]] = {
+    "hough": lambda: HoughMerger(HoughParams(refine_iterations=0)),
+}
 
 #: Built-in mergers that a default ``auto`` does not run: after features and
 #: hough, correlation placed no further pair on the benchmark fleets and cost
@@ -135,14 +145,19 @@ class AutoMerger(LocalMerger):
     sharpen_margin
         The pooled best is sharpened (:func:`sharpen_best`) and the sharpened pose
         kept unless its EvaLIM is lower by more than this; None: no sharpening.
+    members
+        ``{name: factory}`` for members built otherwise than by ``get_merger(name)``;
+        None: :data:`DEFAULT_MEMBERS`, ``{}``: every member as registered.
     """
 
     name = "auto"
 
     def __init__(self, order: Sequence[str] | None = None, *, stop_at_threshold: bool = True,
                  trust: Mapping[str, tuple[str, float]] | None = None,
-                 sharpen_margin: float | None = DEFAULT_SHARPEN_MARGIN) -> None:
+                 sharpen_margin: float | None = DEFAULT_SHARPEN_MARGIN,
+                 members: Mapping[str, Callable[[], LocalMerger]] | None = None) -> None:
         self.order = tuple(order) if order is not None else None
+        self.members = dict(DEFAULT_MEMBERS if members is None else members)
         self.stop_at_threshold = stop_at_threshold
         self.trust = dict(DEFAULT_TRUST if trust is None else trust)
         self.sharpen_margin = sharpen_margin
@@ -236,7 +251,8 @@ class AutoMerger(LocalMerger):
                 run.reasons.append(f"{name}: skipped, time budget spent")
                 break
             t0 = time.perf_counter()
-            res = get_merger(name).propose(a, b, self._rejected, replace(options, time_budget=left))
+            member = self.members[name]() if name in self.members else get_merger(name)
+            res = member.propose(a, b, self._rejected, replace(options, time_budget=left))
             run.stats[f"time_{name}"] = time.perf_counter() - t0
             run.stats["ran"] = float(i + 1)
             hidden.extend(res.skipped)

@@ -137,7 +137,7 @@ class HoughParams:
     #: Refine on the chamfer score in both directions (a's walls on b's too); off:
     #: on the dev fleets it cost 30 % more time and found no more.
     symmetric_refine: bool = False
-    #: Chamfer pattern-search iterations per candidate.
+    #: Chamfer pattern-search iterations per candidate (0: no chamfer polish).
     refine_iterations: int = 18
     #: Best candidates polished by a local search on EvaLIM, and its rounds.
     evalim_polish: int = 1
@@ -281,8 +281,9 @@ class _Search:
         return score
 
     def refine(self, poses: FloatArray) -> FloatArray:
-        """Pattern search of each pose on the chamfer score, down to 1/10 cell and 0.02 deg."""
-        if len(poses) == 0:
+        """Pattern search of each pose on the chamfer score, down to 1/10 cell and 0.02 deg
+        (the poses unchanged with ``refine_iterations`` 0)."""
+        if len(poses) == 0 or self.params.refine_iterations <= 0:
             return poses
         ta = chamfer_table(self.va)
         tables = (ta, chamfer_table(self.vb) if self.params.symmetric_refine else ta)

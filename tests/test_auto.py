@@ -174,3 +174,27 @@ def test_a_best_that_sharpening_drops_below_the_threshold_does_not_stop_auto(
     monkeypatch.setattr(auto_module, "sharpen_best", lowered)
     result = AutoMerger(order, trust={}).propose(a, b, (), opts)
     assert result.stats["ran"] == 2.0 and "time_features" in result.stats
+
+
+def test_auto_builds_hough_without_its_chamfer_polish_and_members_override() -> None:
+    from remmerg.auto import DEFAULT_MEMBERS
+    from remmerg.hough import HoughMerger
+
+    member = DEFAULT_MEMBERS["hough"]()
+    assert isinstance(member, HoughMerger) and member.params.refine_iterations == 0
+    built: list[str] = []
+
+    def counting() -> HoughMerger:
+        built.append("hough")
+        return HoughMerger()
+
+    a, b, truth = make_pair(room("clutter"), 50.0, (0.2, 0.1))
+    result = AutoMerger(("hough",), members={"hough": counting}).propose(a, b)
+    assert built == ["hough"]
+    assert result.best is not None and result.best.merger == "hough"
+    assert_close(result.best.transform, truth, b)
+    # The default auto's Hough member, unpolished, still places the pair: auto
+    # sharpens the pooled best itself.
+    result = AutoMerger(("hough",)).propose(a, b)
+    assert result.best is not None and result.best.merger == "hough"
+    assert_close(result.best.transform, truth, b)
