@@ -249,7 +249,10 @@ def test_mergers_started_together_elect_one(tmp_path):
                  30, "a merged tree from the active merger")
         assert {s["merger_id"] for s in f.seen()[settled:] if "merger_id" in s} <= {winner}
         assert one_active() == winner
-        assert _increasing(f.seen())
+        # Each merger's trees arrive in its version order. Across the two they need
+        # not: in the brief window where both published, each counted on its own.
+        for m in ("m-a", "m-b"):
+            assert _increasing([s for s in f.seen() if s.get("merger_id") == m])
     except AssertionError:
         print(f.logs())
         raise
