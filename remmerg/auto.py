@@ -5,7 +5,8 @@ finds every common area (Hough needs straight lines, features need texture,
 correlation needs walls), so run several and keep what EvaLIM accepts.
 
 The mergers run cheapest first (by default :data:`DEFAULT_ORDER`, features then
-hough, then any merger registered by a user). Each gets the pair's rejected
+hough, then any merger registered by a user; :data:`DEFAULT_MEMBERS` says how some
+are built: hough without its own chamfer polish, since auto sharpens its best). Each gets the pair's rejected
 transforms, so a merger's accepted candidate is one the engine has not refused
 before; as soon as one merger's best candidate reaches the threshold the rest
 are skipped, and so are they when a merger's own evidence is strong enough to
