@@ -253,6 +253,17 @@ def balanced_tree(eng: Engine, truth: dict[str, Rigid2D]) -> None:
         items = nxt
 
 
+def _timed_iterate(eng: Engine, maps: dict[str, OccupancyGrid] | None = None,
+                   scale: float = 1.0, version: int = 0) -> tuple[float, list[Any]]:
+    """Seconds of one ``eng.iterate()`` and its events, after feeding ``maps``
+    (log-odds times ``scale``, as version ``version``) when given."""
+    for name, g in (maps or {}).items():
+        eng.update_map(name, g if scale == 1.0 else g.with_logodds(g.logodds * scale), version)
+    t0 = time.perf_counter()
+    events = eng.iterate()
+    return time.perf_counter() - t0, events
+
+
 def speed(args: argparse.Namespace) -> dict[str, float]:
     maps, truth = window_maps(16, 1000, seed=7)
     eng = Engine(EngineParams(merger=args.merger))
@@ -260,30 +271,16 @@ def speed(args: argparse.Namespace) -> dict[str, float]:
         eng.update_map(name, g, 0)
     balanced_tree(eng, truth)
     eng.iterate()  # takes the maps in; every hypothesis holds
-    for name, g in maps.items():
-        eng.update_map(name, g.with_logodds(g.logodds * 1.01), 1)
-    t0 = time.perf_counter()
-    events = eng.iterate()
-    t_reeval = time.perf_counter() - t0
+    t_reeval, events = _timed_iterate(eng, maps, 1.01, 1)
     kept = sum(e.kind == "evaluate" for e in events)
-    t0 = time.perf_counter()
-    eng.iterate()
-    t_idle = time.perf_counter() - t0
+    t_idle, _ = _timed_iterate(eng)
     # The same, with every hypothesis due for re-judging (as if its maps had grown
     # by recheck_guard): a fresh local merge and the probes for each.
     eng._judged = dict.fromkeys(eng.tree.hypotheses, 1)
-    for name, g in maps.items():
-        eng.update_map(name, g.with_logodds(g.logodds * 1.02), 2)
-    t0 = time.perf_counter()
-    events = eng.iterate()
-    t_rejudge = time.perf_counter() - t0
+    t_rejudge, events = _timed_iterate(eng, maps, 1.02, 2)
     dropped = sum(e.kind == "delete" for e in events)
     fresh = Engine(EngineParams(merger=args.merger))
-    for name, g in maps.items():
-        fresh.update_map(name, g, 0)
-    t0 = time.perf_counter()
-    events = fresh.iterate()
-    t_first = time.perf_counter() - t0
+    t_first, events = _timed_iterate(fresh, maps)
     attempts = sum(e.kind == "propose" for e in events)
     accepted = sum(e.kind == "accept" for e in events)
     return {"reevaluate_15_s": t_reeval, "kept": kept, "idle_s": t_idle,
