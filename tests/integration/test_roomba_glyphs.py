@@ -11,21 +11,17 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import cv2
 import pytest
 import yaml
 from remmerg.node.robot_config import RobotConfig
-from remmerg.node.session import Mailbox, ZenohOptions, open_session
 
-from remmerg.codec.wire import decode_map, map_key
 from remmerg.glyphs import GlyphMap, render_ceiling_view
-from remmerg.grid import OCCUPIED
 from remmerg.transform import Rigid2D
 
-from .conftest import Proc, free_port, read_json, remmerg, wait_for
+from .conftest import read_json, wait_for
+from .roomba_rig import roomba_rig
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -55,47 +51,31 @@ def _glyphs(path) -> dict | None:
 
 
 def test_robot_node_localizes_an_emulated_roomba_by_glyph_frames(tmp_path):
-    emu = subprocess.Popen([sys.executable, "-m", "remmerg.tools.cli", "emulator", "--room", "3", "2.5",
-                            "--wheel-drop-at", "0", "--wheel-drop-s", "12", "--max-seconds", "90"],
-                           stdout=subprocess.PIPE, text=True)
-    robot = None
-    try:
-        assert emu.stdout is not None
-        hello = json.loads(emu.stdout.readline())
-        start = Rigid2D(**hello["start"])
+    scene: dict[str, Rigid2D] = {}
+
+    def camera_args(hello: dict) -> list[str]:
+        scene["start"] = start = Rigid2D(**hello["start"])
         robot_cfg, glyph_file, frames = _scene(tmp_path, start)
-        hub = f"tcp/127.0.0.1:{free_port()}"
-        status = tmp_path / "r.json"
-        (tmp_path / "logs").mkdir()
-        robot = Proc("robot", remmerg("robot", "--source", "roomba", "--serial", hello["port"],
-                                      "--robot", "roomba", "--rate", "2", "--status", str(status),
-                                      "--robot-config", robot_cfg, "--camera", frames,
-                                      "--glyphs", glyph_file, "--camera-fps", "5",
-                                      "--fleet", "rbg", "--no-multicast", "--listen", hub),
-                     tmp_path / "logs").start()
-        box = Mailbox()
-        opts = ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=[hub], fleet="rbg")
-        with open_session(opts) as s:
-            sub = s.declare_subscriber(map_key("rbg", "roomba"), box.on_sample)
-            maps: list = []
+        return ["--robot-config", robot_cfg, "--camera", frames, "--glyphs", glyph_file,
+                "--camera-fps", "5"]
 
-            def replay_done() -> bool:
-                g = _glyphs(status)
-                return bool(g and g["camera_finished"])
+    with roomba_rig(tmp_path, "rbg", ["--room", "3", "2.5", "--wheel-drop-at", "0",
+                                      "--wheel-drop-s", "12", "--max-seconds", "90"],
+                    camera_args) as rig:
+        start, status = scene["start"], rig.status
 
-            def bumped() -> bool:
-                box.wait(0.2)
-                maps.extend(decode_map(p) for _, p in box.take()[0])
-                return bool(maps) and int((maps[-1].grid.states() == OCCUPIED).sum()) > 0
+        def replay_done() -> bool:
+            g = _glyphs(status)
+            return bool(g and g["camera_finished"])
 
-            try:
-                wait_for(replay_done, 40, "the node to replay all glyph frames")
-                glyphs = _glyphs(status)
-                wait_for(bumped, 60, "a map with bumped (occupied) cells", every=0)
-            except AssertionError:
-                print(robot.text()[-3000:])
-                raise
-            sub.undeclare()
+        try:
+            wait_for(replay_done, 40, "the node to replay all glyph frames")
+            glyphs = _glyphs(status)
+            wait_for(rig.bumped, 60, "a map with bumped (occupied) cells", every=0)
+        except AssertionError:
+            print(rig.robot.text()[-3000:])
+            raise
+        maps = rig.maps
         # every replayed frame saw glyphs and gave a fix consistent with odometry
         assert glyphs["fixes"] >= 5 and glyphs["refused"] == 0 and glyphs["localized"], glyphs
         assert glyphs["fixes"] + glyphs["no_glyph"] == glyphs["frames"] and glyphs["no_glyph"] == 0
@@ -104,14 +84,7 @@ def test_robot_node_localizes_an_emulated_roomba_by_glyph_frames(tmp_path):
         assert abs(math.remainder(m["yaw"] - start.yaw, 2 * math.pi)) < math.radians(1.0)
         versions = [mp.version for mp in maps]
         assert versions == sorted(set(versions)) and maps[-1].pose is not None
-        assert robot.stop() == 0, robot.text()[-2000:]
+        assert rig.robot.stop() == 0, rig.robot.text()[-2000:]
         final = read_json(status)
         assert final["published"] >= len(maps) and final["map_to_world"] == m
-        assert "first glyph fix" in robot.text()
-    finally:
-        if robot is not None:
-            robot.stop()
-        emu.terminate()
-        emu.wait(10)
-        if emu.stdout:
-            emu.stdout.close()
+        assert "first glyph fix" in rig.robot.text()
