@@ -59,9 +59,11 @@ DEFAULT_ORDER = ("features", "hough")
 #: best anyway (:func:`sharpen_best`), and the polish was a third of Hough's time.
 #: On the fleet pairs of docs/bench/mergers.md (round 4) auto placed the same or
 #: one more pair with one false accept fewer, at 20-28 % less CPU time.
-DEFAULT_MEMBERS: dict[str, Callable[[], LocalMerger]] = {
-    "hough": lambda: HoughMerger(HoughParams(refine_iterations=0)),
-}
+def _unpolished_hough() -> LocalMerger:
+    return HoughMerger(HoughParams(refine_iterations=0))
+
+
+DEFAULT_MEMBERS: dict[str, Callable[[], LocalMerger]] = {"hough": _unpolished_hough}
 
 #: Built-in mergers that a default ``auto`` does not run: after features and
 #: hough, correlation placed no further pair on the benchmark fleets and cost
