@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -131,8 +132,13 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
             errors = _iterations(work, "iteration_errors")
             stopped = _iterations(work, "stopped_early") - stop0
             attempts = _iterations(work, "attempts") - att0
-    finally:
+    except BaseException:
         launcher.stop_all()
+        print(f"bench service: the fleet's logs and status files are kept in {work}",
+              file=sys.stderr)
+        raise
+    launcher.stop_all()
+    shutil.rmtree(work, ignore_errors=True)  # a finished run leaves nothing behind
     return {"robots": n, **_figures(probe), "iterations": iters,
             "cpu_per_iter": cpu / iters if iters else float("nan"),
             "merger_cpu_share": cpu / duration, "errors": errors, "stopped_early": stopped,
