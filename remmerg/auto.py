@@ -6,7 +6,8 @@ correlation needs walls), so run several and keep what EvaLIM accepts.
 
 The mergers run cheapest first (by default :data:`DEFAULT_ORDER`, features then
 hough, then any merger registered by a user; :data:`DEFAULT_MEMBERS` says how some
-are built: hough without its own chamfer polish, since auto sharpens its best). Each gets the pair's rejected
+are built: hough without its own chamfer polish, since auto sharpens its best).
+Each gets the pair's rejected
 transforms, so a merger's accepted candidate is one the engine has not refused
 before; as soon as one merger's best candidate reaches the threshold the rest
 are skipped, and so are they when a merger's own evidence is strong enough to
@@ -54,15 +55,15 @@ __all__ = ["AutoMerger", "DEFAULT_MEMBERS", "DEFAULT_ORDER", "sharpen_best"]
 #: correlation sharpening, features first also found more pairs than hough first.
 DEFAULT_ORDER = ("features", "hough")
 
+def _unpolished_hough() -> LocalMerger:
+    return HoughMerger(HoughParams(refine_iterations=0))
+
+
 #: How auto builds some of its members (others: ``get_merger(name)``). Hough runs
 #: without its own chamfer polish of every candidate: auto sharpens the pooled
 #: best anyway (:func:`sharpen_best`), and the polish was a third of Hough's time.
 #: On the fleet pairs of docs/bench/mergers.md (round 4) auto placed the same or
 #: one more pair with one false accept fewer, at 20-28 % less CPU time.
-def _unpolished_hough() -> LocalMerger:
-    return HoughMerger(HoughParams(refine_iterations=0))
-
-
 DEFAULT_MEMBERS: dict[str, Callable[[], LocalMerger]] = {"hough": _unpolished_hough}
 
 #: Built-in mergers that a default ``auto`` does not run: after features and

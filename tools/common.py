@@ -42,8 +42,9 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def add_guard_options(p: argparse.ArgumentParser) -> None:
-    """``--ambiguity``, ``--accept-overlap`` and ``--min-constraint``: the guards of the acceptance rule
-    (:class:`remmerg.acceptance.AcceptRule`), shared by ``pair`` and ``merge``."""
+    """``--ambiguity``, ``--accept-overlap`` and ``--min-constraint``: the guards of
+    the acceptance rule (:class:`remmerg.acceptance.AcceptRule`), shared by ``pair``
+    and ``merge``."""
     from remmerg.acceptance import AcceptRule
 
     rule = AcceptRule()
