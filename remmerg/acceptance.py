@@ -41,7 +41,8 @@ from .merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merger
 from .rivals import probe_rival
 from .transform import Rigid2D
 
-__all__ = ["AcceptRule", "Verdict", "best_rival", "guard", "judge", "pinned", "probe_score"]
+__all__ = ["AcceptRule", "MAX_ALTERNATIVES", "Verdict", "best_rival", "distinct_alternatives",
+           "guard", "judge", "known_area", "pinned", "probe_rival_placement", "probe_score"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,6 +103,11 @@ class Verdict:
     overlap_fraction: float | None = None
     refusal: str = ""
     note: str = ""
+    #: The placements the guards could not tell apart: the best first, then the
+    #: distinct rivals within the ambiguity margin (transform, score), at most
+    #: :data:`MAX_ALTERNATIVES`. Filled when the best is refused as ambiguous, so
+    #: that the fleet can settle it (:mod:`remmerg.cycles`).
+    alternatives: tuple[tuple[Rigid2D, float], ...] = ()
 
     @property
     def reason(self) -> str:
@@ -116,6 +122,30 @@ class Verdict:
         return f"best candidate {self.score:.3f} < threshold {self.threshold:.3f}"
 
 
+#: Alternatives kept per ambiguous refusal (the best and its closest rivals).
+MAX_ALTERNATIVES = 4
+
+
+def distinct_alternatives(scored: Iterable[tuple[Rigid2D, float]], best: Rigid2D, score: float,
+                          floor: float, *, dist: float,
+                          angle: float) -> tuple[tuple[Rigid2D, float], ...]:
+    """``best`` and the placements scoring at least ``floor`` that are distinct from
+    it and from each other (farther than ``dist`` / ``angle``), best first, at most
+    :data:`MAX_ALTERNATIVES`."""
+    out = [(best, score)]
+    for t, s in sorted(scored, key=lambda p: -p[1]):
+        if s < floor or len(out) >= MAX_ALTERNATIVES:
+            break
+        if not any(t.close_to(o, dist=dist, angle=angle) for o, _ in out):
+            out.append((t, s))
+    return tuple(out)
+
+
+def known_area(grid: OccupancyGrid) -> float:
+    """Known area of ``grid`` in square metres."""
+    return grid.known_count() * grid.resolution ** 2
+
+
 def best_rival(scored: Iterable[tuple[Rigid2D, float]], best: Rigid2D, *, dist: float,
                angle: float) -> float | None:
     """Highest score among placements farther than ``dist`` metres or ``angle``
@@ -124,19 +154,29 @@ def best_rival(scored: Iterable[tuple[Rigid2D, float]], best: Rigid2D, *, dist: 
     return max(others) if others else None
 
 
-def probe_score(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: OccupancyGrid,
-                t: Rigid2D, score: float, rule: AcceptRule,
-                counts: Callable[[EvalResult], bool], cell: float | None = None) -> float | None:
-    """Score of the best probed rival of ``t`` (:func:`remmerg.rivals.probe_rival`)
-    that is distinct from ``t`` and ``counts`` (overlaps enough); None if none."""
+def probe_rival_placement(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid,
+                          b: OccupancyGrid, t: Rigid2D, score: float, rule: AcceptRule,
+                          counts: Callable[[EvalResult], bool],
+                          cell: float | None = None) -> tuple[float, Rigid2D] | None:
+    """(score, transform) of the best probed rival of ``t``
+    (:func:`remmerg.rivals.probe_rival`) that is distinct from ``t`` and ``counts``
+    (overlaps enough); None if none."""
     cell = cell or max(a.resolution, b.resolution)
     dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
-    found = probe_rival(
+    return probe_rival(
         evaluate, a, b, t, periods=rule.probe_periods, fits=rule.probe_fits, min_dist=dist,
         distinct=lambda q, r: not q.close_to(t, dist=dist, angle=angle) and counts(r),
         floor=score - rule.ambiguity - 0.1,
         refine=lambda ev, start: refine(ev, start, cell, steps=((2.0, 1.0), (1.0, 0.5)),
                                         max_moves=4))
+
+
+def probe_score(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: OccupancyGrid,
+                t: Rigid2D, score: float, rule: AcceptRule,
+                counts: Callable[[EvalResult], bool], cell: float | None = None) -> float | None:
+    """Score of the best probed rival of ``t`` (:func:`remmerg.rivals.probe_rival`)
+    that is distinct from ``t`` and ``counts`` (overlaps enough); None if none."""
+    found = probe_rival_placement(evaluate, a, b, t, score, rule, counts, cell)
     return None if found is None else found[0]
 
 
@@ -161,7 +201,7 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
           *, options: MergeOptions | None = None,
           evaluate: Callable[[Rigid2D], EvalResult] | None = None,
           extra: Sequence[tuple[Rigid2D, float, int]] = (), cell: float | None = None,
-          rejected: Sequence[Rigid2D] = ()) -> Verdict:
+          rejected: Sequence[Rigid2D] = (), reference_area: float | None = None) -> Verdict:
     """Apply the acceptance rule to ``result``'s best candidate (b placed in a).
 
     Parameters
@@ -184,6 +224,11 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
         Metres per cell for the rival distance (default: the coarser map's).
     rejected
         The pair's rejected transforms, handed to the second-opinion mergers.
+    reference_area
+        The known area (square metres) that overlap shares are measured against;
+        default the smaller map's. The engine passes, for a merge of components,
+        the largest local map of the smaller side (:func:`reference_area`), so that
+        the share is per contributing map and does not fall as components grow.
 
     Returns
     -------
@@ -195,10 +240,16 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
         return Verdict(False, None, rule.threshold)
     if best.score < rule.threshold or not rule.guarded:
         return Verdict(best.score >= rule.threshold, best.score, rule.threshold)
-    smaller = max(1, min(a.known_count(), b.known_count()))
+    # Shares are of areas, not cell counts: the maps may differ in resolution, and
+    # EvaLIM counts its overlap on the finer one.
+    cell_area = min(a.resolution, b.resolution) ** 2
+    smaller = min(known_area(a), known_area(b))
+    if reference_area is not None:
+        smaller = min(smaller, reference_area)
+    smaller = max(smaller, cell_area)
 
     def counts(overlap: int) -> bool:
-        return rule.rival_overlap <= 0 or overlap >= rule.rival_overlap * smaller
+        return rule.rival_overlap <= 0 or overlap * cell_area >= rule.rival_overlap * smaller
 
     cell = cell or max(a.resolution, b.resolution)
     dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
@@ -211,15 +262,23 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
     rival = best_rival(pool, best.transform, dist=dist, angle=angle)
     if rule.ambiguity > 0 and rule.probe_rivals:
         ev = evaluate or (options or MergeOptions()).evaluator(a, b).evaluate
-        probed = probe_score(ev, a, b, best.transform, best.score, rule,
-                             lambda r: counts(r.overlap_cells), cell)
-        if probed is not None and (rival is None or probed > rival):
-            rival = probed
-    frac = best.overlap_cells / smaller
+        probed = probe_rival_placement(ev, a, b, best.transform, best.score, rule,
+                                       lambda r: counts(r.overlap_cells), cell)
+        if probed is not None:
+            pool.append((probed[1], probed[0]))
+            if rival is None or probed[0] > rival:
+                rival = probed[0]
+    frac = best.overlap_cells * cell_area / smaller
     note, refusal = guard(best.score, rival, frac, rule)
+    alternatives: tuple[tuple[Rigid2D, float], ...] = ()
+    if refusal.startswith("ambiguous"):
+        alternatives = distinct_alternatives(pool, best.transform, best.score,
+                                             best.score - 2 * rule.ambiguity, dist=dist,
+                                             angle=angle)
     if not refusal:
         note, refusal = pinned(a, b, best.transform, rule, note)
-    return Verdict(not refusal, best.score, rule.threshold, rival, frac, refusal, note)
+    return Verdict(not refusal, best.score, rule.threshold, rival, frac, refusal, note,
+                   alternatives)
 
 
 def pinned(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, rule: AcceptRule,

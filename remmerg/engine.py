@@ -45,14 +45,17 @@ from collections.abc import Callable, Iterable
 from dataclasses import replace
 from typing import Any
 
-from .acceptance import Verdict, judge
+import numpy as np
+
+from .acceptance import Verdict, judge, known_area, pinned
 from .components import attempt_component, next_component, tiebreak
+from .cycles import Closure, Pending, item_edges, settle
 from .engine_params import EngineParams, merge_count
 from .errors import WireFormatError
 from .evalim import EvalResult, PairEvaluator
 from .events import Event
 from .features import refine
-from .grid import OccupancyGrid
+from .grid import UNKNOWN, OccupancyGrid
 from .merger import Candidate, LocalMerger, MergeResult, get_merger
 from .render import render_global
 from .transform import Rigid2D
@@ -100,6 +103,11 @@ class Engine:
         self._renders: dict[str, tuple[tuple[tuple[str, int], ...], OccupancyGrid]] = {}
         #: Known cells of each hypothesis's two sides when the rule last judged it.
         self._judged: dict[str, int] = {}
+        #: Refused placements of local-map pairs, kept for the fleet to settle
+        #: (:mod:`remmerg.cycles`), by (left, right) map ids in name order.
+        self._alternatives: dict[tuple[str, str], Pending] = {}
+        #: Hypotheses accepted by a closed loop -> the loop's other hypothesis.
+        self._support: dict[str, str] = {}
 
     # -- maps ---------------------------------------------------------------
     def update_map(self, map_id: str, grid: OccupancyGrid, version: int) -> bool:
@@ -173,6 +181,12 @@ class Engine:
             else:
                 break
             attempts += 1
+            if progress is not None and len(self.tree.hypotheses) > before:
+                progress(events)
+        if self.params.settle_cycles and self._alternatives and not (
+                should_stop is not None and should_stop()):
+            before = len(self.tree.hypotheses)
+            self._settle(emit)
             if progress is not None and len(self.tree.hypotheses) > before:
                 progress(events)
         live = set(self.tree.hypotheses)
@@ -266,7 +280,9 @@ class Engine:
         """The acceptance rule's refusal of ``h`` on grown maps ("" if it holds, or
         if its maps have not grown by ``recheck_guard`` since it was last judged)."""
         grow = self.params.recheck_guard
-        if grow <= 0 or h.score < h.threshold:
+        if grow <= 0 or h.score < h.threshold or h.id in self._support:
+            # A loop-closed hypothesis was accepted *because* its pair alone is
+            # ambiguous; the loop, not the pair, is its evidence.
             return ""
         known = self._known(h)
         if known < (1.0 + grow) * self._judged.get(h.id, known):
@@ -281,6 +297,7 @@ class Engine:
         rule = self.params.accept_rule(h.threshold)
         verdict = judge(a, b, MergeResult((mine, *fresh.candidates), merger=h.merger), rule,
                         options=self._options, rejected=rejected,
+                        reference_area=self._reference_area(h.left, h.right),
                         evaluate=self._evaluator(h.left, h.right).evaluate, cell=self._cell(h.left),
                         extra=self._doubted(h.left, h.right, h.threshold - rule.ambiguity,
                                             fresh.skipped))
@@ -302,6 +319,9 @@ class Engine:
         self.history.prune(h.id for h in out.deleted)
         for h in out.deleted:
             self._judged.pop(h.id, None)
+            partner = self._support.pop(h.id, None)
+            if partner is not None:
+                self._support.pop(partner, None)
 
     # -- step 3: pair selection ---------------------------------------------
     def _next_pair(self) -> tuple[str, str, str] | None:
@@ -376,7 +396,8 @@ class Engine:
             res = replace(res, merger=self.merger.name)
         verdict = judge(self.render(left), self.render(right), res, rule, options=self._options,
                         evaluate=self._evaluator(left, right).evaluate, extra=extra,
-                        cell=self._cell(left), rejected=rejected)
+                        cell=self._cell(left), rejected=rejected,
+                        reference_area=self._reference_area(left, right))
         return self._decide(left, right, best.transform, best.score, thr,
                             best.merger or res.merger or self.merger.name, "", emit, verdict)
 
@@ -404,6 +425,100 @@ class Engine:
                            emit: Callable[[Event], None]) -> bool:
         return attempt_component(self, x, y, sub, sig, emit)
 
+    def _reference_area(self, left: str, right: str) -> float:
+        """The area overlap shares are measured against: on each side its largest
+        local map, the smaller of the two (per contributing map, so the share of a
+        merge of components does not fall as they grow)."""
+        return min(max(known_area(self._grids[m]) for m in self.tree.leaves(item))
+                   for item in (left, right))
+
+    # -- settling refused pairs with the fleet (remmerg.cycles) ---------------------
+    def _keep_alternatives(self, left: str, right: str, verdict: Verdict) -> None:
+        """Keep the placements of an ambiguous or thin refusal for :meth:`_settle`
+        (not a degenerate one: slides along one corridor compose into loops)."""
+        if not self.params.settle_cycles or verdict.refusal.startswith("degenerate"):
+            return
+        placements = verdict.alternatives
+        if not placements:
+            return
+        p = Pending(self.tree.leftmost(left), self.tree.leftmost(right), placements,
+                    self.iteration, verdict.refusal.split(":")[0]).oriented()
+        self._alternatives[p.key()] = p
+
+    def _settle(self, emit: Callable[[Event], None]) -> None:
+        """Accept the loops that the refused placements close (:func:`remmerg.cycles.settle`);
+        each accepted loop changes the items, so the loops are found again after it."""
+        for _ in range(len(self._alternatives)):
+            owner: dict[str, str] = {}
+            pose: dict[str, Rigid2D] = {}
+            for item in self._top():
+                for m, p in self.tree.map_poses(item).items():
+                    owner[m], pose[m] = item, p
+            self._alternatives = {k: p for k, p in self._alternatives.items()
+                                  if p.left not in owner or owner[p.left] != owner.get(p.right)}
+            edges = item_edges(self._alternatives.values(), owner, pose)
+            if len(edges) < 3:
+                return
+            items = {i for k in edges for i in k}
+            centre = {i: _centre(self._grids[self.tree.leftmost(i)]) for i in items}
+            cell = max(self._cell(i) for i in items)
+            closures = settle(edges, centre, dist=self.params.cycle_cells * cell,
+                              angle=math.radians(self.params.cycle_degrees))
+            if not any(self._accept_closure(c, emit) for c in closures):
+                return
+
+    def _accept_closure(self, c: Closure, emit: Callable[[Event], None]) -> bool:
+        """Accept loop ``c`` as two hypotheses (x + y, then z on them) if both placements
+        pass EvaLIM, the degeneracy test and the rejected list on the current maps."""
+        left, right = self._orient(c.x, c.y)
+        t1 = c.xy if left == c.x else c.xy.inverse()
+        tz = c.xz if left == c.x else c.xy.inverse() @ c.xz  # z in left's frame
+        thr1 = self.params.threshold_for(self.tree.size(left) + self.tree.size(right))
+        r1 = self._evaluator(left, right).evaluate(t1)
+        if r1.score < thr1 or self._blocked(left, right, t1):
+            return False
+        poses = dict(self.tree.map_poses(left))
+        poses.update({m: t1 @ p for m, p in self.tree.map_poses(right).items()})
+        joined = render_global({m: self._grids[m] for m in poses}, poses)
+        zmap = self.render(c.z)
+        n = self.tree.size(left) + self.tree.size(right)
+        z_left = self.tree.size(c.z) > n
+        a, b, t2 = (zmap, joined, tz.inverse()) if z_left else (joined, zmap, tz)
+        thr2 = self.params.threshold_for(n + self.tree.size(c.z))
+        r2 = self._options.evaluator(a, b).evaluate(t2)
+        rule = self.params.accept_rule(thr2)
+        if r2.score < thr2 or pinned(a, b, t2, rule)[1] or pinned(
+                self.render(left), self.render(right), t1, rule)[1]:
+            return False
+        why = (f"closes a loop with {c.z} (misfit {c.error:.2f} m): the only combination "
+               f"of the refused placements of {c.x}, {c.y}, {c.z} that does")
+        h1 = Hypothesis.make(left, right, t1, r1.score, thr1, cell=self._cell(left),
+                             merger="cycle", versions=self._versions_of(left, right),
+                             created=self.iteration)
+        if self._blocked(*((c.z, h1.id) if z_left else (h1.id, c.z)), t2, h1=h1):
+            return False
+        self.tree.add(h1)
+        l2, r2_ = (c.z, h1.id) if z_left else (h1.id, c.z)
+        h2 = Hypothesis.make(l2, r2_, t2, r2.score, thr2, cell=self._cell(l2), merger="cycle",
+                             versions=self._versions_of(l2, r2_), created=self.iteration)
+        self.tree.add(h2)
+        for h in (h1, h2):
+            self._judged[h.id] = self._known(h)
+            emit(self._event("accept", left=h.left, right=h.right, hypothesis=h.id,
+                             transform=h.transform, score=h.score, threshold=h.threshold,
+                             merger=h.merger, reason=f"{why}; score {h.score:.3f} >= "
+                                                      f"{h.threshold:.3f}"))
+        self._support[h1.id], self._support[h2.id] = h2.id, h1.id
+        return True
+
+    def _blocked(self, left: str, right: str, t: Rigid2D, h1: Hypothesis | None = None) -> bool:
+        """Whether a *deleted* rejected entry (evidence against) lies at ``t``."""
+        if h1 is not None and h1.id in (left, right):
+            return False  # a pair with a hypothesis not yet made has no entries
+        dist, angle = self._tolerance(left)
+        e = self.rejected.blocks(left, right, t, dist=dist, angle=angle)
+        return e is not None and e.kind == DELETED
+
     def _tolerance(self, item: str) -> tuple[float, float]:
         return self.params.reject_cells * self._cell(item), math.radians(self.params.reject_degrees)
 
@@ -419,6 +534,7 @@ class Engine:
                 emit(self._event("fail", left=left, right=right, transform=transform,
                                  score=score, threshold=thr, merger=merger,
                                  reason=verdict.refusal))
+                self._keep_alternatives(left, right, verdict)
                 return False
         if score <= 0.0:
             # EvaLIM is exactly 0 only when no candidate shared enough known cells:
@@ -489,6 +605,8 @@ class Engine:
                 "map_versions": dict(self._versions), "tree": self.tree.to_dict(),
                 "rejected": self.rejected.to_list(), "history": self.history.to_list(),
                 "pending": [e.to_dict() for e in self._pending], "judged": dict(self._judged),
+                "alternatives": [p.to_dict() for p in self._alternatives.values()],
+                "support": dict(self._support),
                 "log": [e.to_dict() for e in self.log]}
 
     @classmethod
@@ -508,12 +626,23 @@ class Engine:
             eng.history = MergeHistory.from_list(state["history"])
             eng._pending = [Event.from_dict(d) for d in state.get("pending", [])]
             eng._judged = {str(k): int(v) for k, v in dict(state.get("judged", {})).items()}
+            alts = [Pending.from_dict(d) for d in state.get("alternatives", [])]
+            eng._alternatives = {p.key(): p for p in alts}
+            eng._support = {str(k): str(v) for k, v in dict(state.get("support", {})).items()}
             eng.log.extend(Event.from_dict(d) for d in state.get("log", []))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise WireFormatError(f"malformed engine state: {exc!r}") from exc
         if set(eng.tree.maps) != set(eng._versions):
             raise WireFormatError("malformed engine state: tree maps and map versions differ")
         return eng
+
+
+def _centre(grid: OccupancyGrid) -> np.ndarray:
+    """The centroid of ``grid``'s known cells in its world frame."""
+    rows, cols = np.nonzero(grid.states() != UNKNOWN)
+    if rows.size == 0:
+        return np.zeros(2)
+    return np.asarray(grid.lattice.cell_to_world(rows.mean(), cols.mean()), float)
 
 
 def events_text(events: Iterable[Event]) -> str:

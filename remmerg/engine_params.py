@@ -70,6 +70,11 @@ class EngineParams:
     it was last judged; one now refused as ambiguous is deleted with a *proposal*
     entry (not believed, but not contradicted); default 0.05 (every 5 % of growth).
     0: never (the thesis's rule; round 2 of docs/bench/merge.md).
+
+    With ``settle_cycles`` (default on; not in the thesis) the placements of pairs
+    refused as ambiguous or thin are kept, and a loop of three items that exactly
+    one combination of them closes (within ``cycle_cells`` cells and
+    ``cycle_degrees``) is accepted (:mod:`remmerg.cycles`).
     """
 
     hset: int = DEFAULT_HSET
@@ -98,6 +103,9 @@ class EngineParams:
     min_constraint: float = DEFAULT_MIN_CONSTRAINT
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
+    settle_cycles: bool = True
+    cycle_cells: float = 6.0
+    cycle_degrees: float = 6.0
     reject_cells: float = 1.5
     reject_degrees: float = 1.5
     min_overlap: int = DEFAULT_MIN_OVERLAP

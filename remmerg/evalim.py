@@ -186,7 +186,8 @@ class PairEvaluator:
         The two maps. A transform passed to :meth:`evaluate` maps ``b``'s world
         frame into ``a``'s.
     d_max
-        Distance threshold in cells (of the finer map); 0 is direct cell comparison.
+        Distance threshold in cells of the coarser map (counted on the finer
+        lattice, where the maps are compared); 0 is direct cell comparison.
     w_occ
         Weight of the occupied similarity, in [0, 1].
     min_overlap, min_overlap_fraction
@@ -210,7 +211,12 @@ class PairEvaluator:
             raise ValueError(f"d_max must be a non-negative integer, got {d_max!r}")
         if not (0.0 <= w_occ <= 1.0):
             raise ValueError(f"w_occ must lie in [0, 1], got {w_occ!r}")
-        self.d_max = int(d_max)
+        # d_max counts cells of the *coarser* map: two maps of different
+        # resolutions are compared on the finer lattice, where a coarse map's wall
+        # is several cells thick and its position uncertain by one coarse cell, so
+        # a tolerance in fine cells would punish the coarse map for its resolution.
+        self.d_max = int(round(int(d_max) * max(a.resolution, b.resolution)
+                               / min(a.resolution, b.resolution)))
         self.w_occ = float(w_occ)
         self.min_overlap = int(min_overlap)
         self.min_overlap_fraction = float(min_overlap_fraction)

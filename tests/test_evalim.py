@@ -119,8 +119,14 @@ maps = st.builds(_random_states, st.integers(0, 2**32 - 1),
 lattice_transforms = st.builds(
     lambda dx, dy, k: Rigid2D(0.1 * dx, 0.1 * dy, k * math.pi / 2),
     st.integers(-6, 6), st.integers(-6, 6), st.integers(0, 3))
+def _off_half_cell(t: Rigid2D) -> bool:
+    """Not an exact half-cell shift: there nearest-neighbour warping rounds a tie, and
+    a window of the canvas may round it the other way than the whole canvas."""
+    return all(abs(abs(math.remainder(v / 0.1, 1.0)) - 0.5) > 1e-6 for v in (t.x, t.y))
+
+
 any_transforms = st.builds(Rigid2D, st.floats(-1.0, 1.0), st.floats(-1.0, 1.0),
-                           st.floats(-math.pi, math.pi))
+                           st.floats(-math.pi, math.pi)).filter(_off_half_cell)
 
 
 @settings(max_examples=60, deadline=None)
@@ -241,7 +247,23 @@ def test_different_resolutions_use_the_finer_lattice() -> None:
     a_fine = OccupancyGrid.from_states(np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1), 0.05)
     b = OccupancyGrid.from_states(fine_b, 0.05)
     t = Rigid2D(0.2, -0.1, 0.0)
-    assert evalim(a, b, t, **NO_MIN) == evalim(a_fine, b, t, **NO_MIN)
+    # d_max counts the coarser map's cells: 2 cells of 0.1 m are 4 of the 0.05 lattice.
+    assert evalim(a, b, t, d_max=2, **NO_MIN) == evalim(a_fine, b, t, d_max=4, **NO_MIN)
+    assert evalim(a, b, t, d_max=0, **NO_MIN) == evalim(a_fine, b, t, d_max=0, **NO_MIN)
+
+
+def test_the_distance_tolerance_counts_cells_of_the_coarser_map() -> None:
+    """d_max is in cells of the coarser map (issue 13: fleets that mix resolutions):
+    walls 0.15 m off are within 2 cells of a 0.1 m map, not of a 0.05 m one."""
+    fine = np.full((80, 80), F, np.int8)
+    fine[[10, 11, 60, 61], :] = O
+    fine[:, [20, 21]] = O
+    shifted = np.roll(fine, 3, axis=0)  # 0.15 m
+    g_fine = OccupancyGrid.from_states(fine, 0.05)
+    g_shift = OccupancyGrid.from_states(shifted, 0.05)
+    g_coarse = OccupancyGrid.from_states(shifted[::2, ::2], 0.1)
+    assert evalim(g_fine, g_coarse, Rigid2D.identity(), **NO_MIN).score >= 0.99
+    assert evalim(g_fine, g_shift, Rigid2D.identity(), **NO_MIN).score < 0.9
 
 
 def test_cached_evaluator_equals_one_shot() -> None:

@@ -44,6 +44,17 @@ from remmerg.tree import Hypothesis
 MAPS = shared_maps()
 WORLDS = ["freiburg_079", "freiburg_101", "hbrs_athome_lab", "intel_lab", "rplidar_office",
           "sim_nav2_warehouse", "willow_garage"]
+#: The split of ../shared/maps used since session 4: rules are tuned on ``dev``
+#: (seeds 1-2) and reported on ``heldout`` (maps never tuned on, seeds 101-102).
+#: The first seven maps (``old``) were tuned on by sessions 1-3 at seeds 1-2.
+MAP_SETS = {
+    "old": WORLDS,
+    "dev": ["freiburg_079", "intel_lab", "rplidar_office", "sim_nav2_warehouse",
+            "waterloo_e7_floor5", "sim_aws_bookstore"],
+    "heldout": ["freiburg_101", "hbrs_athome_lab", "willow_garage", "waterloo_e7_floor3",
+                "utexas_gdc_floor3", "roomba_home", "sim_aws_small_house"],
+}
+MAP_SETS["all"] = MAP_SETS["dev"] + MAP_SETS["heldout"]
 
 
 @dataclass
@@ -64,6 +75,11 @@ class FleetResult:
     seconds: float = 0.0
     worst_err_cells: float = 0.0
     oracle: int = 0
+    mode: str = "staged"
+    near: int = 0
+    ceil20: int = 0
+    ceil10: int = 0
+    refused_right: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -111,7 +127,7 @@ class Judge:
 
     def wrong(self, left_map: str, right_map: str, t: Rigid2D, *, gross: bool = False) -> bool:
         d, a = self.error(left_map, right_map, t)
-        lim = (10.0, 10.0) if gross else self.tol
+        lim = (20.0, 10.0) if gross else self.tol
         return d > lim[0] or a > lim[1]
 
 
@@ -145,28 +161,76 @@ def oracle_largest(fleet: Any, params: EngineParams) -> int:
     return largest_connected(names, links)
 
 
-def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> FleetResult:
-    from remmerg.tools.dataset import make_fleet
+FLEET_CACHE = Path("/tmp/remmerg-bench-fleets")
 
+
+def fleet_for(world: str, robots: int, seed: int, duration: float, stages: int,
+              mixed: bool = False) -> Any:
+    """The dataset fleet of ``world`` (cached on disk: simulating one takes seconds);
+    ``mixed``: robots of ``tools.dataset.MIXED_PROFILES`` in turn."""
+    import pickle
+
+    from remmerg.tools.dataset import MIXED_PROFILES, make_fleet
+
+    FLEET_CACHE.mkdir(parents=True, exist_ok=True)
+    tag = "_mixed" if mixed else ""
+    path = FLEET_CACHE / f"{world}_r{robots}_s{seed}_d{duration:.0f}_st{stages}{tag}.pkl"
+    if path.exists():
+        with path.open("rb") as f:
+            return pickle.load(f)
     grid = read_map(next((MAPS / world).glob("*.yaml")), require_known=True)
-    fleet = make_fleet(grid, robots, seed=seed, duration=args.duration, stages=args.stages)
+    fleet = make_fleet(grid, robots, seed=seed, duration=duration, stages=stages,
+                       profiles=MIXED_PROFILES if mixed else None)
+    fleet.world = None  # the world is re-read when needed; keep the cache small
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("wb") as f:
+        pickle.dump(fleet, f)
+    tmp.replace(path)
+    return fleet
+
+
+def ceilings(fleet: Any, params: EngineParams) -> tuple[int, int]:
+    """Largest groups reachable through pairs whose true placement overlaps at least
+    20 % and at least 10 % of the smaller map's known cells (the connectivity ceiling)."""
+    names = sorted(fleet.maps)
+    opts = params.merge_options()
+    shares = {}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            ga, gb = fleet.maps[a], fleet.maps[b]
+            r = opts.evaluator(ga, gb).evaluate(fleet.truth[a].inverse() @ fleet.truth[b])
+            shares[a, b] = r.overlap_cells / max(1, min(ga.known_count(), gb.known_count()))
+    return tuple(largest_connected(names, [p for p, f in shares.items() if f >= lim])
+                 for lim in (0.2, 0.1))  # type: ignore[return-value]
+
+
+def engine_params(args: argparse.Namespace, seed: int) -> EngineParams:
+    return EngineParams(merger=args.merger, adaptive=args.adaptive, seed=seed,
+                        component_merging=args.component_merging,
+                        keep_margin=args.keep_margin, ambiguity=args.ambiguity,
+                        accept_overlap=args.accept_overlap, probe_rivals=not args.no_probe,
+                        rival_mergers=tuple(args.rival_mergers), probe_fits=args.probe_fits,
+                        recheck_guard=args.recheck_guard, margin_overlap=args.margin_overlap,
+                        min_constraint=args.min_constraint,
+                        rival_overlap=args.rival_overlap,
+                        recheck_refine=not args.no_retune, **dict(args.param or []))
+
+
+def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace,
+              final: bool = False) -> FleetResult:
+    """One fleet merged by the engine: its staged maps (``final`` False) or only its
+    final maps, fed once (as ``remmerg merge final/*.yaml``)."""
+    fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.mixed)
     judge = Judge(fleet, args.tol_cells, args.tol_deg)
-    params = EngineParams(merger=args.merger, adaptive=args.adaptive, seed=seed,
-                          component_merging=args.component_merging,
-                          keep_margin=args.keep_margin, ambiguity=args.ambiguity,
-                          accept_overlap=args.accept_overlap, probe_rivals=not args.no_probe,
-                          rival_mergers=tuple(args.rival_mergers), probe_fits=args.probe_fits,
-                          recheck_guard=args.recheck_guard, margin_overlap=args.margin_overlap,
-                          min_constraint=args.min_constraint,
-                          rival_overlap=args.rival_overlap,
-                          recheck_refine=not args.no_retune)
+    params = engine_params(args, seed)
     eng = Engine(params)
-    res = FleetResult(world, robots, seed)
+    res = FleetResult(world, robots, seed, mode="final" if final else "staged")
     wrong_ids: set[str] = set()
     t0 = time.perf_counter()
-    for k in range(args.stages):
-        for name, stages in fleet.stages.items():
-            eng.update_map(name, stages[min(k, len(stages) - 1)], k)
+    stages = [len(s) - 1 for s in fleet.stages.values()][:1] if final else range(args.stages)
+    for k in stages:
+        for name, st in fleet.stages.items():
+            eng.update_map(name, st[min(k, len(st) - 1)], k)
         for _ in range(args.steps):
             for ev in eng.iterate():
                 if ev.kind == "accept":
@@ -180,8 +244,13 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> F
                     res.wrong_deleted += ev.hypothesis in wrong_ids
                 elif ev.kind == "reject":
                     res.proposals_rejected += 1
+                elif ev.kind == "fail" and ev.transform is not None and ev.reason:
+                    lm, rm = eng.tree.leftmost(ev.left), eng.tree.leftmost(ev.right)
+                    if not judge.wrong(lm, rm, ev.transform):
+                        why = ev.reason.split(":")[0].split(" ")[0]
+                        res.refused_right[why] = res.refused_right.get(why, 0) + 1
     res.seconds = time.perf_counter() - t0
-    res.oracle = oracle_largest(fleet, params)
+    res.ceil20, res.ceil10 = ceilings(fleet, params)
     summary = eng.summary()
     res.largest = summary["largest"]
     res.final_hyps = len(summary["hypotheses"])
@@ -191,25 +260,46 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> F
         t = Rigid2D(h["x"], h["y"], h["yaw"])
         res.incorrect += judge.wrong(lm, rm, t)
         gross = judge.wrong(lm, rm, t, gross=True)
+        d_c, d_a = judge.error(lm, rm, t)
         res.gross += gross
+        res.near += (not gross) and d_c > 3.0
         if not gross:
             links.append((lm, rm))
-        res.worst_err_cells = max(res.worst_err_cells, judge.error(lm, rm, t)[0])
+        res.worst_err_cells = max(res.worst_err_cells, d_c)
     res.largest_right = largest_connected(sorted(fleet.maps), links)
     return res
 
 
-def quality(args: argparse.Namespace) -> list[FleetResult]:
+def fleet_specs(args: argparse.Namespace) -> list[tuple[str, int, int]]:
+    worlds = args.worlds or MAP_SETS[args.set]
     out = []
-    worlds = args.worlds or WORLDS
     for i, world in enumerate(worlds):
         for seed in range(args.seeds):
-            robots = 5 + (i + seed) % 5
-            r = run_fleet(world, robots, seed + args.first_seed, args)
+            robots = args.min_robots + (i + seed) % (args.max_robots - args.min_robots + 1)
+            out.append((world, robots, seed + args.first_seed))
+    return out
+
+
+def _run_one(job: tuple[str, int, int, argparse.Namespace, bool]) -> FleetResult:
+    world, robots, seed, args, final = job
+    return run_fleet(world, robots, seed, args, final)
+
+
+def quality(args: argparse.Namespace) -> list[FleetResult]:
+    from concurrent.futures import ProcessPoolExecutor
+
+    modes = [m == "final" for m in args.modes.split(",")]
+    jobs = [(w, r, s, args, f) for f in modes for w, r, s in fleet_specs(args)]
+    # Simulate (and cache) the fleets first, one process each.
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        list(pool.map(fleet_for, *zip(*[(w, r, s, args.duration, args.stages, args.mixed)
+                                         for w, r, s in fleet_specs(args)], strict=True)))
+        out = []
+        for r in pool.map(_run_one, jobs):
             out.append(r)
-            print(f"  {world:18s} robots {robots} seed {seed + args.first_seed}: largest {r.largest}/{robots} "
-                  f"(oracle {r.oracle}), "
-                  f"incorrect {r.incorrect} (gross {r.gross}), {r.seconds:.1f} s",
+            print(f"  {r.mode:6s} {r.world:20s} robots {r.robots} seed {r.seed}: largest "
+                  f"{r.largest}/{r.robots} (ceilings {r.ceil20}/{r.ceil10}), gross {r.gross}, "
+                  f"near {r.near}, refused right {r.refused_right}, {r.seconds:.1f} s",
                   file=sys.stderr, flush=True)
     return out
 
@@ -327,30 +417,55 @@ def pair_acceptance(cache: Path, seeds: list[str], merger: str) -> dict[str, dic
 
 
 def print_quality(rows: list[FleetResult]) -> None:
-    print("| world | robots | largest | oracle | largest % | largest right % | final hyps "
-          "| incorrect (>3 cells/3 deg) "
-          "| gross (>10) | accepted ever | deleted (rejected %) | wrong accepted / deleted "
-          "| time s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| mode | world | seed | robots | largest | largest right | ceiling 20 % / 10 % "
+          "| gross (>20 cells/10 deg) | near (3-20 cells) | accepted ever | deleted "
+          "| wrong accepted / deleted | right candidates refused | time s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r.world} | {r.robots} | {r.largest} | {r.oracle} | {r.largest_pct:.1f} "
-              f"| {r.largest_right_pct:.1f} | {r.final_hyps} "
-              f"| {r.incorrect} | {r.gross} | {r.accepted} | {r.deleted} ({r.rejected_pct:.1f}) "
-              f"| {r.wrong_accepted} / {r.wrong_deleted} | {r.seconds:.1f} |")
-    n = len(rows)
-    if n:
-        print(f"| **mean** | {sum(r.robots for r in rows) / n:.1f} | | | "
-              f"**{sum(r.largest_pct for r in rows) / n:.1f}** | "
-              f"**{sum(r.largest_right_pct for r in rows) / n:.1f}** | | "
-              f"{sum(r.incorrect_pct for r in rows) / n:.1f} % | {sum(r.gross for r in rows)} | "
-              f"| {sum(r.rejected_pct for r in rows) / n:.1f} % | | "
-              f"{sum(r.seconds for r in rows) / n:.1f} |")
+        refused = ", ".join(f"{k} {v}" for k, v in sorted(r.refused_right.items())) or "-"
+        print(f"| {r.mode} | {r.world} | {r.seed} | {r.robots} | {r.largest} ({r.largest_pct:.0f} %) "
+              f"| {r.largest_right} | {r.ceil20} / {r.ceil10} "
+              f"| {r.gross} | {r.near} | {r.accepted} | {r.deleted} "
+              f"| {r.wrong_accepted} / {r.wrong_deleted} | {refused} | {r.seconds:.1f} |")
+    for mode in sorted({r.mode for r in rows}):
+        sel = [r for r in rows if r.mode == mode]
+        n = len(sel)
+        pct = lambda f: sum(100.0 * f(r) / r.robots for r in sel) / n  # noqa: E731
+        print(f"| **{mode}, mean of {n}** | | | {sum(r.robots for r in sel) / n:.1f} "
+              f"| **{pct(lambda r: r.largest):.1f} %** | {pct(lambda r: r.largest_right):.1f} % "
+              f"| {pct(lambda r: r.ceil20):.1f} % / {pct(lambda r: r.ceil10):.1f} % "
+              f"| **{sum(r.gross for r in sel)}** | {sum(r.near for r in sel)} "
+              f"| {sum(r.accepted for r in sel)} | {sum(r.deleted for r in sel)} "
+              f"| {sum(r.wrong_accepted for r in sel)} / {sum(r.wrong_deleted for r in sel)} | "
+              f"| {sum(r.seconds for r in sel) / n:.1f} |")
+
+
+def _param(text: str) -> tuple[str, Any]:
+    name, _, value = text.partition("=")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tools/bench merge", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--worlds", nargs="*", default=None, help=f"default: {' '.join(WORLDS)}")
+    p.add_argument("--worlds", nargs="*", default=None, help="maps of ../shared/maps (default: --set)")
+    p.add_argument("--set", choices=sorted(MAP_SETS), default="dev",
+                   help="map set: " + "; ".join(f"{k}: {' '.join(v)}" for k, v in MAP_SETS.items()
+                                                if k != "all") + " (default dev)")
+    p.add_argument("--modes", default="staged,final",
+                   help="staged (stages fed in turn), final (final maps fed once), or both "
+                        "(default staged,final)")
+    p.add_argument("--mixed", action="store_true",
+                   help="fleets mixing sensors, ranges, noise and resolutions "
+                        "(tools.dataset.MIXED_PROFILES) instead of one short-range sensor")
+    p.add_argument("--min-robots", type=int, default=3)
+    p.add_argument("--max-robots", type=int, default=7)
+    p.add_argument("--jobs", type=int, default=2, help="fleets merged in parallel (default 2)")
+    p.add_argument("--param", action="append", type=_param, metavar="NAME=VALUE",
+                   help="any other EngineParams field (repeatable)")
     p.add_argument("--seeds", type=int, default=1, help="fleets per world (default 1)")
     p.add_argument("--first-seed", type=int, default=1,
                    help="seed of the first fleet per world (default 1; 101 for held-out fleets)")

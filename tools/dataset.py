@@ -23,7 +23,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -89,6 +89,28 @@ class Fleet:
         return self.world
 
 
+@dataclass(frozen=True)
+class RobotProfile:
+    """One kind of robot in a mixed fleet: its range sensor, map resolution
+    (None: the world's) and odometry."""
+
+    sensor: RangeSensor
+    resolution: float | None = None
+    noise: OdometryNoise = field(default_factory=OdometryNoise)
+
+
+#: A fleet mixing sensors, ranges, noise levels and resolutions: a short-range
+#: sensor (the dataset default), a noisier 8 m lidar, and a 6 m sensor mapping at
+#: 0.1 m with worse odometry and rarer absolute fixes.
+MIXED_PROFILES = (
+    RobotProfile(DATASET_SENSOR),
+    RobotProfile(RangeSensor(max_range=8.0, beams=360, rate=5.0, sigma=0.03)),
+    RobotProfile(RangeSensor(max_range=6.0, beams=240, rate=5.0, sigma=0.02), 0.1,
+                 OdometryNoise(scale_sigma=0.003, base_sigma=0.003, wheel_sigma=0.003,
+                               glyph_interval=10.0)),
+)
+
+
 def robot_names(n: int) -> list[str]:
     """``robot00``, ``robot01``, ...: ids that sort in robot order."""
     return [f"robot{i:02d}" for i in range(n)]
@@ -125,7 +147,7 @@ def make_fleet(world: OccupancyGrid, n_robots: int, *, seed: int, duration: floa
                stages: int = 5, sensor: str = "range", resolution: float | None = None,
                rate: float = DATASET_RATE, spread: float | None = None,
                noise: OdometryNoise | None = None, range_sensor: RangeSensor | None = None,
-               frame_shift: float = 10.0,
+               frame_shift: float = 10.0, profiles: Sequence[RobotProfile] | None = None,
                on_progress: Callable[[float], None] | None = None) -> Fleet:
     """Simulate ``n_robots`` mapping ``world`` for ``duration`` seconds.
 
@@ -152,6 +174,10 @@ def make_fleet(world: OccupancyGrid, n_robots: int, *, seed: int, duration: floa
     frame_shift
         Each map frame is placed under a random transform with any yaw and up to
         this many metres of shift per axis.
+    profiles
+        Robots of different kinds: robot i gets ``profiles[i % len(profiles)]``
+        (its range sensor, map resolution and odometry), overriding
+        ``range_sensor``, ``resolution`` and ``noise``; a fleet that mixes sensors.
     on_progress
         Called with the fraction done after each simulated second.
     """
@@ -168,11 +194,14 @@ def make_fleet(world: OccupancyGrid, n_robots: int, *, seed: int, duration: floa
     names = robot_names(n_robots)
     frames = [_random_frame(rng, frame_shift) for _ in names]
     child_seeds = rng.integers(0, 2**31 - 1, n_robots)
+    mix = list(profiles or [RobotProfile(range_sensor or DATASET_SENSOR, resolution,
+                                         noise or OdometryNoise())])
     robots = [
-        SimRobot(w, s, seed=int(cs), sensor=sensor, resolution=resolution or world.resolution,
-                 rate=rate, noise=noise or OdometryNoise(),
-                 range_sensor=range_sensor or DATASET_SENSOR, map_frame=f)
-        for s, f, cs in zip(starts, frames, child_seeds, strict=True)
+        SimRobot(w, s, seed=int(cs), sensor=sensor,
+                 resolution=mix[i % len(mix)].resolution or world.resolution,
+                 rate=rate, noise=mix[i % len(mix)].noise,
+                 range_sensor=mix[i % len(mix)].sensor, map_frame=f)
+        for i, (s, f, cs) in enumerate(zip(starts, frames, child_seeds, strict=True))
     ]
     snapshots = _run(dict(zip(names, robots, strict=True)), duration, stages, rate, on_progress)
     return Fleet(
