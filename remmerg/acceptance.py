@@ -45,6 +45,16 @@ __all__ = ["AcceptRule", "MAX_ALTERNATIVES", "Verdict", "best_rival", "distinct_
            "guard", "judge", "known_area", "pinned", "probe_rival_placement", "probe_score"]
 
 
+#: ``AcceptRule.ambiguity_ratio``: a rival must leave less than 3 times the
+#: best's disagreement to make it ambiguous. On the dev pairs (docs/merge.md) the
+#: wrong bests that came within the margin of a rival had ratios of 0.8-2.1
+#: (those at 2.7 and 3.1 were thin or degenerate), the right ones 1.9-7.6.
+DEFAULT_AMBIGUITY_RATIO = 3.0
+#: The least disagreement ``1 - score`` a ratio is taken of: at a score of 1.0
+#: every rival would otherwise be infinitely worse.
+DISAGREEMENT_FLOOR = 0.005
+
+
 @dataclass(frozen=True, slots=True)
 class AcceptRule:
     """Parameters of the acceptance rule (defaults: the project's; see module doc).
@@ -60,7 +70,11 @@ class AcceptRule:
     overlap share the ambiguity margin grows as ``ambiguity * margin_overlap /
     overlap`` (less shared map, less evidence: a clearer win is asked; 0: fixed);
     ``min_constraint``: the least ratio of the weaker to the stronger direction in
-    which the shared walls pin the placement (:mod:`remmerg.constraint`; 0: no test).
+    which the shared walls pin the placement (:mod:`remmerg.constraint`; 0: no test);
+    ``ambiguity_ratio``: a rival within ``ambiguity`` of the best is still not
+    ambiguous when it leaves at least this many times the best's disagreement
+    (``1 - score``, at least :data:`DISAGREEMENT_FLOOR`) unexplained (0: the
+    fixed margin alone, the rule before session 4).
     """
 
     threshold: float = DEFAULT_THRESHOLD
@@ -75,12 +89,13 @@ class AcceptRule:
     rival_mergers: tuple[str, ...] = ("hough",)
     margin_overlap: float = 0.0
     min_constraint: float = DEFAULT_MIN_CONSTRAINT
+    ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
         """The thesis's rule: the bare threshold, no guard."""
         return cls(threshold=threshold, ambiguity=0.0, accept_overlap=0.0, probe_rivals=False,
-                   rival_mergers=(), min_constraint=0.0)
+                   rival_mergers=(), min_constraint=0.0, ambiguity_ratio=0.0)
 
     @property
     def guarded(self) -> bool:
@@ -189,7 +204,10 @@ def guard(score: float, rival: float | None, overlap_fraction: float | None,
     if rule.margin_overlap > 0 and overlap_fraction:
         margin *= max(1.0, rule.margin_overlap / overlap_fraction)
     if rule.ambiguity > 0 and rival is not None and rival > score - margin:
-        return note, f"ambiguous: {note} within {margin:.3f}"
+        ratio = (1.0 - rival) / max(1.0 - score, DISAGREEMENT_FLOOR)
+        if rule.ambiguity_ratio <= 0 or ratio < rule.ambiguity_ratio:
+            return note, f"ambiguous: {note} within {margin:.3f}"
+        note += f" (within {margin:.3f}, but it leaves {ratio:.1f}x the disagreement)"
     if rule.accept_overlap > 0 and overlap_fraction is not None:
         note += f"{'; ' if note else ''}overlap {100 * overlap_fraction:.0f}% of the smaller map"
         if overlap_fraction < rule.accept_overlap:

@@ -9,7 +9,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from .acceptance import AcceptRule
+from .acceptance import DEFAULT_AMBIGUITY_RATIO, AcceptRule
 from .constraint import DEFAULT_MIN_CONSTRAINT
 from .evalim import (
     DEFAULT_D_MAX,
@@ -101,6 +101,7 @@ class EngineParams:
     probe_fits: int = 0
     margin_overlap: float = 0.0
     min_constraint: float = DEFAULT_MIN_CONSTRAINT
+    ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
     settle_cycles: bool = True
@@ -139,6 +140,7 @@ class EngineParams:
                           rival_cells=self.rival_cells, rival_mergers=self.rival_mergers,
                           margin_overlap=self.margin_overlap,
                           min_constraint=self.min_constraint,
+                          ambiguity_ratio=self.ambiguity_ratio,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 
     def merge_options(self) -> MergeOptions:

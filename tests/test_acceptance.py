@@ -151,6 +151,6 @@ def test_an_overlap_scaled_margin_asks_thin_overlaps_for_a_clearer_win():
     # Best 0.98, rival 0.92: a clear win at the fixed 0.05 margin; at 25 % overlap
     # with margin_overlap 0.5 the margin doubles to 0.10 and the win is not clear.
     assert guard(0.98, 0.92, 0.25, AcceptRule())[1] == ""
-    note, refusal = guard(0.98, 0.92, 0.25, AcceptRule(margin_overlap=0.5))
+    note, refusal = guard(0.98, 0.92, 0.25, AcceptRule(margin_overlap=0.5, ambiguity_ratio=0))
     assert refusal.startswith("ambiguous") and "0.100" in refusal
     assert guard(0.98, 0.92, 0.6, AcceptRule(margin_overlap=0.5))[1] == ""  # ample overlap

@@ -77,6 +77,7 @@ class FleetResult:
     oracle: int = 0
     mode: str = "staged"
     near: int = 0
+    by_loop: int = 0
     ceil20: int = 0
     ceil10: int = 0
     refused_right: dict[str, int] = field(default_factory=dict)
@@ -235,6 +236,7 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace,
             for ev in eng.iterate():
                 if ev.kind == "accept":
                     res.accepted += 1
+                    res.by_loop += ev.merger == "cycle"
                     lm, rm = eng.tree.leftmost(ev.left), eng.tree.leftmost(ev.right)
                     if judge.wrong(lm, rm, ev.transform, gross=True):
                         res.wrong_accepted += 1
@@ -299,7 +301,7 @@ def quality(args: argparse.Namespace) -> list[FleetResult]:
             out.append(r)
             print(f"  {r.mode:6s} {r.world:20s} robots {r.robots} seed {r.seed}: largest "
                   f"{r.largest}/{r.robots} (ceilings {r.ceil20}/{r.ceil10}), gross {r.gross}, "
-                  f"near {r.near}, refused right {r.refused_right}, {r.seconds:.1f} s",
+                  f"near {r.near}, loop-closed {r.by_loop}, refused right {r.refused_right}, {r.seconds:.1f} s",
                   file=sys.stderr, flush=True)
     return out
 
