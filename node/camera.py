@@ -13,7 +13,7 @@ before, or None. Replayed frames are due at ``k / fps`` seconds after the first
 live camera would drop it.
 
 :class:`GlyphLocalizer` turns frames plus the robot's odometry into the pose
-the robot maps with: glyphs are detected and fitted (:mod:`remmerg.glyphs`),
+the robot maps with: glyphs are detected and fitted (:mod:`remmerg.robot_side.glyphs`),
 fused with odometry, and expressed in the robot's map frame (the odometry
 frame), so the map never jumps; the first fix places that frame in the glyph
 (world) frame (``map_to_world``).
@@ -37,7 +37,8 @@ import yaml
 from numpy.typing import NDArray
 
 from remmerg.errors import MapFormatError, RemmergError
-from remmerg.glyphs import (
+from remmerg.maps.transform import Rigid2D
+from remmerg.robot_side.glyphs import (
     Camera,
     GlyphFix,
     GlyphMap,
@@ -45,7 +46,6 @@ from remmerg.glyphs import (
     detect_glyphs,
     fit_glyph_pose,
 )
-from remmerg.transform import Rigid2D
 
 __all__ = ["CameraSpecError", "FrameSource", "ImageDirectory", "VideoFile", "DeviceCamera",
            "open_camera", "load_glyph_map", "GlyphLocalizer", "make_localizer", "IMAGE_SUFFIXES"]
@@ -318,7 +318,7 @@ class GlyphLocalizer:
     frames
         The upward camera.
     glyph_map, camera, ceiling_height
-        What :func:`remmerg.glyphs.fit_glyph_pose` needs; ``ceiling_height`` is
+        What :func:`remmerg.robot_side.glyphs.fit_glyph_pose` needs; ``ceiling_height`` is
         above the camera's optical centre (m).
     fuser
         The glyph/odometry fuser (default: :class:`GlyphOdometryFuser` defaults).

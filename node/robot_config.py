@@ -23,8 +23,8 @@ from typing import Any
 import yaml
 
 from remmerg.errors import RemmergError
-from remmerg.glyphs import Camera
-from remmerg.transform import Rigid2D
+from remmerg.maps.transform import Rigid2D
+from remmerg.robot_side.glyphs import Camera
 
 __all__ = ["RobotConfig", "RobotConfigError", "LIGHT_BUMPER_NAMES"]
 
@@ -93,7 +93,7 @@ class RobotConfig:
     light_bumper_range_m: float = 0.05
     max_wheel_speed_mm_s: float = 500.0
     camera_height_m: float = 0.10
-    # The camera defaults are remmerg.glyphs.Camera's (a 640x480 webcam with a
+    # The camera defaults are remmerg.robot_side.glyphs.Camera's (a 640x480 webcam with a
     # mildly wide lens); calibrate yours (cv2.calibrateCamera) and set them.
     ceiling_height_m: float = 2.5
     camera_resolution_px: tuple[int, int] = (640, 480)
@@ -180,7 +180,7 @@ class RobotConfig:
         return None
 
     def camera(self) -> Camera:
-        """The upward camera model (:class:`remmerg.glyphs.Camera`) of this config."""
+        """The upward camera model (:class:`remmerg.robot_side.glyphs.Camera`) of this config."""
         (w, h), (fx, fy), (cx, cy) = self.camera_resolution_px, self.camera_focal_px, \
             self.camera_center_px
         mx, my, myaw = self.camera_mount

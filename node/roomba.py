@@ -33,7 +33,7 @@ from typing import Any
 import serial
 
 from remmerg.errors import RemmergError
-from remmerg.transform import Rigid2D
+from remmerg.maps.transform import Rigid2D
 
 from .robot_config import RobotConfig
 

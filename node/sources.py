@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from remmerg.errors import MapFormatError
-from remmerg.grid import OccupancyGrid
-from remmerg.transform import Rigid2D
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 log = logging.getLogger("remmerg.robot")
 
@@ -84,7 +84,7 @@ class ReplaySource(MapSource):
     """
 
     def __init__(self, paths: list[Path], *, interval: float = 2.0) -> None:
-        from remmerg.mapio import read_map
+        from remmerg.maps.mapio import read_map
 
         stages = replay_stages(paths)
         if not stages:
@@ -116,20 +116,20 @@ class ReplaySource(MapSource):
 
 def load_world(spec: str) -> OccupancyGrid:
     """A world grid: a map YAML path, or ``generated[:SEED]`` for generated rooms."""
-    from remmerg.sim import generate_rooms
+    from remmerg.robot_side.sim import generate_rooms
 
     if spec.startswith("generated"):
         _, _, seed = spec.partition(":")
         # 2 x 4 furnished rooms: varied enough that robots' partial maps are not
         # ambiguous (a 2 x 3 building of bare rooms is refused by the engine's guard).
         return generate_rooms(int(seed or 0), rows=2, cols=4, boxes=5)
-    from remmerg.mapio import read_map
+    from remmerg.maps.mapio import read_map
 
     return read_map(spec)
 
 
 class SimSource(MapSource):
-    """A simulated robot (remmerg.sim.SimRobot) exploring a world, faster than real time.
+    """A simulated robot (remmerg.robot_side.sim.SimRobot) exploring a world, faster than real time.
 
     Robot ``index`` of ``count`` starts at the ``index``-th of the start poses
     drawn with ``fleet_seed``, so N node processes given the same world and seed
@@ -139,7 +139,7 @@ class SimSource(MapSource):
     def __init__(self, world: str, *, index: int = 0, count: int = 1, fleet_seed: int = 0,
                  speed: float = 4.0, step: float = 0.05, sensor: str = "range",
                  spread: float | None = None) -> None:
-        from remmerg.sim import SimRobot, World, start_poses
+        from remmerg.robot_side.sim import SimRobot, World, start_poses
 
         if not 0 <= index < count:
             raise ValueError(f"robot index {index} outside 0..{count - 1}")
@@ -183,8 +183,8 @@ class RoombaSource(MapSource):
     def __init__(self, url: str, *, config: Any = None, resolution: float = 0.1,
                  seed: int = 0, drive: bool = True, localizer: Any = None,
                  roomba: Any = None) -> None:
-        from remmerg.mapping import FilterParams, Mapper
-        from remmerg.sim import Explorer, ExplorerParams, RobotGeometry
+        from remmerg.robot_side.mapping import FilterParams, Mapper
+        from remmerg.robot_side.sim import Explorer, ExplorerParams, RobotGeometry
 
         from .roomba import Roomba
 

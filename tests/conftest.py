@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN
 
 #: map_saver's trinary grey levels.
 PIXEL = {OCCUPIED: 0, FREE: 254, UNKNOWN: 205}
@@ -18,7 +18,7 @@ def write_trinary_map(path: Path, states: np.ndarray, *, resolution: float = 0.0
                       origin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Path:
     """Write a tri-state array (row 0 = bottom) as a map_saver-style YAML + P5 PGM.
 
-    Written by hand (not with remmerg.mapio) so mapio's tests do not test mapio
+    Written by hand (not with remmerg.maps.mapio) so mapio's tests do not test mapio
     with itself.
     """
     s = np.asarray(states)

@@ -1,4 +1,4 @@
-"""The acceptance rule (remmerg.acceptance), applied to one local merge result: the
+"""The acceptance rule (remmerg.local_merging.acceptance), applied to one local merge result: the
 bare threshold of the thesis, and the guards that refuse ambiguous placements and
 thin overlaps without calling them wrong."""
 
@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from remmerg.acceptance import AcceptRule, Verdict, best_rival, guard, judge
-from remmerg.merger import Candidate, MergeOptions, MergeResult
-from remmerg.rivals import half_turn
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.acceptance import AcceptRule, Verdict, best_rival, guard, judge
+from remmerg.local_merging.local_merger import Candidate, MergeOptions, MergeResult
+from remmerg.local_merging.rivals import half_turn
+from remmerg.maps.transform import Rigid2D
 from tests.test_rivals import PERIOD, RES, aisles, asymmetric_room, symmetric_room, window
 
 
@@ -109,7 +109,7 @@ def test_verdict_reason_reads_well():
 
 
 def test_candidates_on_rejected_transforms_are_skipped_but_reported():
-    from remmerg.merger import LocalMerger
+    from remmerg.local_merging.local_merger import LocalMerger
 
     w = asymmetric_room()
     a, b = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
@@ -130,8 +130,8 @@ def test_candidates_on_rejected_transforms_are_skipped_but_reported():
 
 
 def test_the_engine_counts_skipped_placements_as_rivals_unless_deleted():
-    from remmerg.engine import Engine, EngineParams
-    from remmerg.tree import DELETED, PROPOSAL, Hypothesis
+    from remmerg.global_merging.engine import Engine, EngineParams
+    from remmerg.global_merging.tree import DELETED, PROPOSAL, Hypothesis
 
     w = asymmetric_room()
     eng = Engine(EngineParams(merger="hough"))

@@ -9,10 +9,15 @@ import numpy as np
 import pytest
 from test_features import RES, assert_close, make_pair, room
 
-from remmerg.auto import AutoMerger, sharpen_best
-from remmerg.grid import FREE, OCCUPIED, OccupancyGrid
-from remmerg.merger import Candidate, MergeOptions, available_mergers, get_merger
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.auto import AutoMerger, sharpen_best
+from remmerg.local_merging.local_merger import (
+    Candidate,
+    MergeOptions,
+    available_mergers,
+    get_merger,
+)
+from remmerg.maps.grid import FREE, OCCUPIED, OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 
 def test_auto_is_registered_with_the_others() -> None:
@@ -157,7 +162,7 @@ def test_sharpen_best_leaves_a_best_at_the_ceiling_alone() -> None:
 
 def test_a_best_that_sharpening_drops_below_the_threshold_does_not_stop_auto(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    import remmerg.auto as auto_module
+    import remmerg.local_merging.auto as auto_module
 
     a, b, _ = make_pair(room("clutter"), 120.0, (0.3, 0.0))
     first = get_merger("correlation").propose(a, b)
@@ -177,8 +182,8 @@ def test_a_best_that_sharpening_drops_below_the_threshold_does_not_stop_auto(
 
 
 def test_auto_builds_hough_without_its_chamfer_polish_and_members_override() -> None:
-    from remmerg.auto import DEFAULT_MEMBERS
-    from remmerg.hough import HoughMerger
+    from remmerg.local_merging.auto import DEFAULT_MEMBERS
+    from remmerg.local_merging.hough import HoughMerger
 
     member = DEFAULT_MEMBERS["hough"]()
     assert isinstance(member, HoughMerger) and member.params.refine_iterations == 0

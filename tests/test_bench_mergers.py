@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from remmerg.tools.bench_mergers import (
+from remmerg.tools.benchmarks.mergers import (
     BenchConfig,
     _accuracy_table,
     _miss_table,
@@ -85,7 +85,7 @@ def test_miss_table_says_why_each_merger_missed() -> None:
 
 
 def test_ceiling_counts_pairs_whose_evalim_optimum_near_the_truth_is_off() -> None:
-    from remmerg.tools.bench_mergers import _ceiling_lines
+    from remmerg.tools.benchmarks.mergers import _ceiling_lines
 
     recs = _records(True)
     assert _ceiling_lines(recs, _cfg(("auto",)), 0.95) == ""  # records without the climb

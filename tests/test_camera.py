@@ -16,7 +16,7 @@ from remmerg.node.camera import CameraSpecError, DeviceCamera, load_glyph_map, o
 from remmerg.node.robot_config import RobotConfig, RobotConfigError
 
 from remmerg.errors import MapFormatError
-from remmerg.glyphs import Camera, GlyphMap
+from remmerg.robot_side.glyphs import Camera, GlyphMap
 
 
 class Clock:

@@ -13,9 +13,9 @@ import yaml
 from remmerg.tools import cmd_eval, cmd_merge, cmd_pair, dataset, sim
 from remmerg.tools.common import write_trinary
 
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from remmerg.mapio import read_map, write_map
-from remmerg.transform import Rigid2D
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from remmerg.maps.mapio import read_map, write_map
+from remmerg.maps.transform import Rigid2D
 
 ROS_KEYS = {"image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh", "mode"}
 

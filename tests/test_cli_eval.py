@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from remmerg.tools.cmd_eval import main
 
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN
 
 
 def _room(rows: int = 30, cols: int = 40) -> np.ndarray:

@@ -13,15 +13,15 @@ import pytest
 from remmerg.tools import cmd_merge
 from test_engine import STAGES, GridMerger, crop, true_rel
 
-import remmerg.merger
-from remmerg.mapio import read_map, write_map
-from remmerg.transform import Rigid2D
+import remmerg.local_merging.local_merger
+from remmerg.maps.mapio import read_map, write_map
+from remmerg.maps.transform import Rigid2D
 
 
 @pytest.fixture(autouse=True)
 def grid_merger(monkeypatch):
     """Make the test merger available by name, for these tests only."""
-    monkeypatch.setitem(remmerg.merger._REGISTRY, "grid", GridMerger)
+    monkeypatch.setitem(remmerg.local_merging.local_merger._REGISTRY, "grid", GridMerger)
 
 
 def staged_fleet(root: Path) -> list[Path]:
@@ -124,7 +124,7 @@ def test_bad_options_exit_2(tmp_path, capsys):
 
 
 def test_a_map_with_no_known_cell_is_its_own_root(tmp_path, capsys):
-    from remmerg.grid import OccupancyGrid
+    from remmerg.maps.grid import OccupancyGrid
 
     empty = write_map(OccupancyGrid(np.zeros((5, 5), np.float32), 0.1), tmp_path / "E.yaml")
     good = write_map(crop("A", 0, 30), tmp_path / "A.yaml")

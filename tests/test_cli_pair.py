@@ -11,9 +11,9 @@ from remmerg.tools import cmd_pair
 from remmerg.tools.cli import main as remmerg_main
 from test_hough import OFFICE, error, moved_map, plan_map
 
-from remmerg.grid import FREE
-from remmerg.merger import available_mergers
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.local_merger import available_mergers
+from remmerg.maps.grid import FREE
+from remmerg.maps.transform import Rigid2D
 
 TRUTH = Rigid2D(1.2, -0.7, math.radians(35.0))
 

@@ -1,4 +1,4 @@
-"""The degeneracy test of a merge (remmerg.constraint) and its place in the
+"""The degeneracy test of a merge (remmerg.local_merging.constraint) and its place in the
 acceptance rule: an overlap whose shared walls all run one way (a stretch of
 corridor) does not pin the placement and is refused until the maps grow."""
 
@@ -9,11 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from remmerg.acceptance import AcceptRule, judge
-from remmerg.constraint import constraint_ratio
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from remmerg.merger import Candidate, MergeOptions, MergeResult
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.acceptance import AcceptRule, judge
+from remmerg.local_merging.constraint import constraint_ratio
+from remmerg.local_merging.local_merger import Candidate, MergeOptions, MergeResult
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 from tests.test_rivals import OneShotMerger
 
 RES = 0.1
@@ -106,7 +106,7 @@ def test_without_the_test_the_corridor_merge_passes(rule: AcceptRule):
 
 
 def test_the_engine_waits_for_the_junction_then_merges():
-    from remmerg.engine import Engine, EngineParams
+    from remmerg.global_merging.engine import Engine, EngineParams
 
     early_a, early_b, truth = pair(junction=False)
     params = EngineParams(merger="oneshot", probe_rivals=False, rival_mergers=())
@@ -128,7 +128,7 @@ def test_the_engine_waits_for_the_junction_then_merges():
 
 
 def test_component_merging_applies_the_same_test():
-    from remmerg.engine import Engine, EngineParams
+    from remmerg.global_merging.engine import Engine, EngineParams
     from tests.test_engine import SmallOnlyMerger, crop
 
     engine = Engine(EngineParams(merger="small", min_overlap=700, component_merging=True),

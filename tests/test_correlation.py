@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from test_features import RES, assert_close, make_pair, room
 
-from remmerg.correlation import CorrelationMerger, sharpen, wall_field
-from remmerg.features import map_view
-from remmerg.grid import FREE, OccupancyGrid
-from remmerg.merger import MergeOptions, get_merger
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.correlation import CorrelationMerger, sharpen, wall_field
+from remmerg.local_merging.features import map_view
+from remmerg.local_merging.local_merger import MergeOptions, get_merger
+from remmerg.maps.grid import FREE, OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 
 @pytest.mark.parametrize("kind,yaw,shift", [

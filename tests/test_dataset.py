@@ -15,10 +15,10 @@ from remmerg.tools import dataset, sim
 from remmerg.tools.dataset import load_fleet, make_fleet, write_fleet
 
 from remmerg.errors import MapFormatError
-from remmerg.evalim import evalim
-from remmerg.mapio import write_map
-from remmerg.sim import generate_rooms
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.evalim import evalim
+from remmerg.maps.mapio import write_map
+from remmerg.maps.transform import Rigid2D
+from remmerg.robot_side.sim import generate_rooms
 
 
 @pytest.fixture(scope="module")

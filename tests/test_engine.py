@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 
 from remmerg.codec.state import pack_state, unpack_state
-from remmerg.engine import Engine, EngineParams, merge_count
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
-from remmerg.merger import Candidate, LocalMerger, MergeOptions, MergeResult
-from remmerg.render import render_roots
-from remmerg.transform import Rigid2D
-from remmerg.tree import DELETED
+from remmerg.global_merging.engine import Engine, EngineParams, merge_count
+from remmerg.global_merging.tree import DELETED
+from remmerg.local_merging.local_merger import Candidate, LocalMerger, MergeOptions, MergeResult
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
+from remmerg.maps.render import render_roots
+from remmerg.maps.transform import Rigid2D
 
 RES = 0.1
 

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from remmerg.evalim import PairEvaluator, distance_grid, evalim
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.evalim import PairEvaluator, distance_grid, evalim
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
+from remmerg.maps.transform import Rigid2D
 
 O, F, U = OCCUPIED, FREE, UNKNOWN  # noqa: E741 - short names keep the cell rows readable
 NO_MIN = {"min_overlap": 0, "min_overlap_fraction": 0.0}

@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from remmerg.features import FeatureMerger, map_view, rigid_ransac
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_grid
-from remmerg.merger import MergeOptions, MergeResult, get_merger
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.features import FeatureMerger, map_view, rigid_ransac
+from remmerg.local_merging.local_merger import MergeOptions, MergeResult, get_merger
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_grid
+from remmerg.maps.transform import Rigid2D
 
 RES = 0.05
 

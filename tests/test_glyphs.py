@@ -11,7 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from remmerg.glyphs import (
+from remmerg.maps.transform import Rigid2D
+from remmerg.robot_side.glyphs import (
     Camera,
     Glyph,
     GlyphDetection,
@@ -23,7 +24,6 @@ from remmerg.glyphs import (
     fit_glyph_pose,
     render_ceiling_view,
 )
-from remmerg.transform import Rigid2D
 
 H = 2.4   # ceiling above the camera (m)
 GLYPHS = GlyphMap.grid((0.0, 0.0), (4, 4), 1.0)
@@ -130,7 +130,7 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_importing_glyphs_loads_no_io_libraries():
-    code = ("import sys, remmerg.glyphs\n"
+    code = ("import sys, remmerg.robot_side.glyphs\n"
             "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'serial'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""

@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from remmerg.errors import MapFormatError
-from remmerg.grid import (
+from remmerg.maps.grid import (
     FREE,
     LOGODDS_FREE,
     LOGODDS_OCCUPIED,
@@ -20,7 +20,7 @@ from remmerg.grid import (
     OccupancyGrid,
     logit,
 )
-from remmerg.transform import Rigid2D
+from remmerg.maps.transform import Rigid2D
 
 lattices = st.builds(
     Lattice,

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from remmerg.errors import MapFormatError
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid
-from remmerg.hough import (
+from remmerg.local_merging.hough import (
     HoughMerger,
     HoughParams,
     hough_spectrum,
@@ -17,8 +16,9 @@ from remmerg.hough import (
     projection_offsets,
     rotation_candidates,
 )
-from remmerg.merger import MergeOptions, get_merger
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.local_merger import MergeOptions, get_merger
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 # -- synthetic floor plans ---------------------------------------------------
 # A plan is drawn in metres: walls are segments with a thickness, furniture is
@@ -308,7 +308,7 @@ def test_wrong_types_raise_map_format_error():
 def test_projection_offsets_on_projections_shorter_than_the_highpass_window():
     # Regression: tiny maps (a few cells along an axis) made the high-pass filter
     # return a longer array than its input and crashed the merger node's iteration.
-    from remmerg.hough_spectra import _highpass, projection_offsets
+    from remmerg.local_merging.hough_spectra import _highpass, projection_offsets
 
     h = np.array([1.0, 2.0, 3.0, 4.0])
     assert _highpass(h, 11).shape == h.shape

@@ -8,9 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_grid
-from remmerg.hough import HoughMerger, HoughParams, _Search, projection_offsets
-from remmerg.hough_grids import (
+from remmerg.local_merging.hough import HoughMerger, HoughParams, _Search, projection_offsets
+from remmerg.local_merging.hough_grids import (
     SIM,
     CellTable,
     MapView,
@@ -19,8 +18,9 @@ from remmerg.hough_grids import (
     chamfer_table,
     split_counts,
 )
-from remmerg.hough_spectra import Projection
-from remmerg.transform import Rigid2D
+from remmerg.local_merging.hough_spectra import Projection
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_grid
+from remmerg.maps.transform import Rigid2D
 
 
 def _brute_sums(values: np.ndarray, lat: Lattice, pts: np.ndarray, poses: np.ndarray) -> np.ndarray:

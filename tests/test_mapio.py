@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from remmerg.errors import MapFormatError
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from remmerg.mapio import (
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from remmerg.maps.mapio import (
     from_ros_occupancy,
     map_id,
     read_map,
@@ -22,8 +22,8 @@ from remmerg.mapio import (
     to_ros_occupancy,
     write_map,
 )
-from remmerg.pnm import read_pnm, write_pgm
-from remmerg.transform import Rigid2D
+from remmerg.maps.pnm import read_pnm, write_pgm
+from remmerg.maps.transform import Rigid2D
 
 SHARED_MAPS = sorted((Path(__file__).resolve().parents[2] / "shared" / "maps").glob("*/*.yaml"))
 

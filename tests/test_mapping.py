@@ -9,9 +9,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from remmerg.mapping import FilterParams, Mapper, apply_free, apply_occupied, disc_offsets
-from remmerg.sim import World
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from remmerg.robot_side.mapping import (
+    FilterParams,
+    Mapper,
+    apply_free,
+    apply_occupied,
+    disc_offsets,
+)
+from remmerg.robot_side.sim import World
 
 
 def logit(p: float) -> float:

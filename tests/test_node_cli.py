@@ -1,7 +1,7 @@
 """Bad flags of the node commands: one line on stderr, exit status 2, no traceback."""
 
 import pytest
-from remmerg.node import merger, robot
+from remmerg.node import merge_service_process, robot
 
 
 @pytest.mark.parametrize("argv", [
@@ -12,7 +12,7 @@ from remmerg.node import merger, robot
     ["--listen", "bogus"],
 ])
 def test_merger_refuses_bad_flags_in_one_line(argv, capsys, tmp_path):
-    assert merger.main([*argv, "--state", str(tmp_path / "s")]) == 2
+    assert merge_service_process.main([*argv, "--state", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("remmerg merger: error:")
     assert "Traceback" not in err[0]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import msgpack
 import pytest
 from integration.conftest import write_fleet_maps
-from remmerg.node.merger import MergerNode
+from remmerg.node.merge_service import MergeService
 from remmerg.node.persist import (
     MergerSnapshot,
     VersionCounter,
@@ -18,7 +18,7 @@ from remmerg.node.sources import ReplaySource, replay_stages
 
 from remmerg.codec.wire import decode_tree, encode_map, encode_tree
 from remmerg.errors import WireFormatError
-from remmerg.merger import LocalMerger, register_merger
+from remmerg.local_merging.local_merger import LocalMerger, register_merger
 
 
 @pytest.fixture(scope="module")
@@ -95,14 +95,14 @@ def test_robot_node_publishes_changes_at_most_at_its_rate(maps, tmp_path):
 
 
 def _map(path, robot: str, version: int, fleet: str = "f") -> bytes:
-    from remmerg.mapio import read_map
+    from remmerg.maps.mapio import read_map
 
     return encode_map(robot, version, read_map(path), fleet=fleet, stamp=0.0)
 
 
 def test_merger_node_merges_publishes_and_resumes(maps, tmp_path):
     state = tmp_path / "m.state"
-    m = MergerNode("f", "m1", state=state, t_max=0.5)
+    m = MergeService("f", "m1", state=state, t_max=0.5)
     m.activate()
     for i, p in enumerate(maps):
         assert m.on_map(f"remmerg/f/map/r{i}", _map(p, f"r{i}", 1))
@@ -117,7 +117,7 @@ def test_merger_node_merges_publishes_and_resumes(maps, tmp_path):
     assert tree.largest == 3 and tree.epoch == 1 and set(tree.map_versions) == {"r0", "r1", "r2"}
     assert m.step(100.0) is None  # a finished fleet publishes nothing new
     # a restart resumes: epoch + 1, versions keep growing, nothing lost
-    m2 = MergerNode("f", "m1", state=state, t_max=0.5)
+    m2 = MergeService("f", "m1", state=state, t_max=0.5)
     m2.activate()
     assert m2.epoch == 2 and m2.engine.missing_maps() == ["r0", "r1", "r2"]
     for i, p in enumerate(maps):
@@ -128,7 +128,7 @@ def test_merger_node_merges_publishes_and_resumes(maps, tmp_path):
 
 def test_merger_node_publishes_inside_an_iteration_and_reserves_versions(maps, tmp_path):
     state = tmp_path / "m.state"
-    m = MergerNode("f", "m1", state=state, t_max=0.5)
+    m = MergeService("f", "m1", state=state, t_max=0.5)
     sent: list[bytes] = []
     files: list[bytes] = []  # the state file as each partial tree goes out
 
@@ -154,13 +154,13 @@ def test_merger_node_publishes_inside_an_iteration_and_reserves_versions(maps, t
     # killed right after any partial publication, a merger resumes at or above its version
     for i, data in enumerate(files):
         (tmp_path / f"k{i}.state").write_bytes(data)
-        m2 = MergerNode("f", "m1", state=tmp_path / f"k{i}.state")
+        m2 = MergeService("f", "m1", state=tmp_path / f"k{i}.state")
         m2.activate()
         assert m2.version >= decode_tree(sent[i]).version
 
 
 def test_merger_node_drops_malformed_and_misaddressed_maps(maps):
-    m = MergerNode("f", "m1")
+    m = MergeService("f", "m1")
     m.activate()
     assert not m.on_map("remmerg/f/map/r0", b"\x93garbage")
     assert not m.on_map("remmerg/f/map/r1", _map(maps[0], "r0", 1))  # on another robot's key
@@ -176,7 +176,7 @@ def _tree(merger_id: str, version: int, epoch: int = 1) -> bytes:
 
 
 def test_standby_merger_does_nothing_and_two_active_resolve_by_id(maps):
-    m = MergerNode("f", "m2")
+    m = MergeService("f", "m2")
     assert m.on_liveliness("remmerg/f/alive/merger/m1", "put") is None and m.mergers == {"m1"}
     m.on_map("remmerg/f/map/r0", _map(maps[0], "r0", 1))
     assert m.step(0.0) is None and m.iterations == 0  # stand-by: no iteration, no tree
@@ -188,14 +188,14 @@ def test_standby_merger_does_nothing_and_two_active_resolve_by_id(maps):
     assert m.active
     m.on_tree("remmerg/f/tree", _tree("m1", 50))  # a smaller id is active too: we step down
     assert not m.active and m.step(1.0) is None
-    twin = MergerNode("f", "m1")
+    twin = MergeService("f", "m1")
     twin.activate()
     twin.on_tree("remmerg/f/tree", _tree("m1", 3, epoch=7))
     assert twin.id_conflicts == 1  # a tree under our own id, of an epoch we never had
 
 
 def test_liveliness_tracks_robots_and_asks_for_their_maps():
-    m = MergerNode("f", "m1")
+    m = MergeService("f", "m1")
     assert m.on_liveliness("remmerg/f/alive/robot/r7", "put") == "r7"
     assert m.alive == {"r7"}
     assert m.on_liveliness("remmerg/f/alive/robot/r7", "delete") is None and m.alive == set()
@@ -212,7 +212,7 @@ class _Boom(LocalMerger):
 
 def test_a_failing_local_merger_does_not_stop_the_merger(maps):
     register_merger("boom-test", _Boom)
-    m = MergerNode("f", "m1", params={"merger": "boom-test"})
+    m = MergeService("f", "m1", params={"merger": "boom-test"})
     m.activate()
     for i, p in enumerate(maps[:2]):
         m.on_map(f"remmerg/f/map/r{i}", _map(p, f"r{i}", 1))
@@ -223,7 +223,7 @@ def test_a_failing_local_merger_does_not_stop_the_merger(maps):
 
 
 def test_bad_inputs_are_one_line_and_exit_2(tmp_path, capsys):
-    from remmerg.node import merger, robot
+    from remmerg.node import merge_service_process, robot
 
     assert robot.main(["--replay", str(tmp_path / "missing.yaml")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -232,14 +232,14 @@ def test_bad_inputs_are_one_line_and_exit_2(tmp_path, capsys):
     assert "--serial" in capsys.readouterr().err
     bad = tmp_path / "m.state"
     bad.write_bytes(b"garbage")
-    assert merger.main(["--state", str(bad)]) == 2
+    assert merge_service_process.main(["--state", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "m.state" in err[0]
     assert robot.main(["--replay", str(tmp_path), "--fleet", "a/b"]) == 2
 
 
 def test_election_when_every_merger_stands_by():
-    m = MergerNode("f", "m-a")
+    m = MergeService("f", "m-a")
     m.on_liveliness("remmerg/f/alive/merger/m-b", "put")
     t0 = m.other_tree_at
     assert not m.should_activate(t0 + 1.0, standby=False, quiet=3.0)  # give others time
@@ -247,7 +247,7 @@ def test_election_when_every_merger_stands_by():
     assert not m.should_activate(t0 + 3.5, standby=True, quiet=3.0)  # a configured stand-by waits
     m.on_tree("remmerg/f/tree", _tree("m-b", 5))  # m-b is active after all
     assert not m.should_activate(m.other_tree_at + 1.0, standby=False, quiet=3.0)
-    b = MergerNode("f", "m-b")
+    b = MergeService("f", "m-b")
     b.on_liveliness("remmerg/f/alive/merger/m-a", "put")
     assert not b.should_activate(b.other_tree_at + 100.0, standby=False, quiet=3.0)  # larger id
     b.on_liveliness("remmerg/f/alive/merger/m-a", "delete")

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from remmerg.errors import MapFormatError
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from remmerg.render import render_global, render_roots
-from remmerg.transform import Rigid2D
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from remmerg.maps.render import render_global, render_roots
+from remmerg.maps.transform import Rigid2D
 
 
 def grid(states: np.ndarray, res: float = 0.1, origin: Rigid2D | None = None) -> OccupancyGrid:

@@ -1,4 +1,4 @@
-"""Rival probes of the engine's ambiguity guard (remmerg.rivals) and the re-check
+"""Rival probes of the engine's ambiguity guard (remmerg.local_merging.rivals) and the re-check
 refinement: a one-placement merger's wrong merge in a repetitive or symmetric
 world is refused; a right merge that drifts a cell is kept, not deleted."""
 
@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from remmerg.engine import Engine, EngineParams
-from remmerg.evalim import PairEvaluator
-from remmerg.grid import FREE, OCCUPIED, OccupancyGrid
-from remmerg.merger import Candidate, LocalMerger, MergeOptions, MergeResult
-from remmerg.rivals import half_turn, overlap_centroid, repeat_vectors
-from remmerg.transform import Rigid2D
+from remmerg.global_merging.engine import Engine, EngineParams
+from remmerg.local_merging.evalim import PairEvaluator
+from remmerg.local_merging.local_merger import Candidate, LocalMerger, MergeOptions, MergeResult
+from remmerg.local_merging.rivals import half_turn, overlap_centroid, repeat_vectors
+from remmerg.maps.grid import FREE, OCCUPIED, OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 RES = 0.1
 PERIOD = 40  # cells between shelves
@@ -194,7 +194,7 @@ def test_merge_result_without_candidates_is_not_probed():
 def test_other_fits_find_the_neighbouring_aisles():
     # B (aisles 2-4 of the hall) placed one aisle off; among its strongest other
     # fits on A are one aisle back (the truth) and one aisle on, along the row.
-    from remmerg.rivals import other_fits
+    from remmerg.local_merging.rivals import other_fits
 
     w = aisles()
     a, b = window(w, 0, 240), window(w, 60, 140, frame_x=6.0)
@@ -208,7 +208,7 @@ def test_other_fits_find_the_neighbouring_aisles():
 
 
 def test_the_other_fits_probe_scores_the_truth_as_the_rival():
-    from remmerg.acceptance import AcceptRule, probe_score
+    from remmerg.local_merging.acceptance import AcceptRule, probe_score
 
     w = aisles()
     a, b = window(w, 0, 240), window(w, 60, 140, frame_x=6.0)
@@ -238,7 +238,7 @@ class FirstLookMerger(LocalMerger):
 
 @pytest.mark.parametrize("grow, kept", [(0.05, False), (0.0, True)])
 def test_a_merge_found_ambiguous_on_grown_maps_is_dropped_not_condemned(grow, kept):
-    from remmerg.tree import PROPOSAL
+    from remmerg.global_merging.tree import PROPOSAL
 
     w = aisles()
     a = window(w, 0, 240)

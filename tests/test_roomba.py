@@ -34,7 +34,7 @@ from remmerg.node.roomba import (
 )
 from remmerg.tools import roomba_emulator as emu
 
-from remmerg.transform import Rigid2D, wrap_angle
+from remmerg.maps.transform import Rigid2D, wrap_angle
 
 
 def frame_values(rng: np.random.Generator) -> dict[int, int]:

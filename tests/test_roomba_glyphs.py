@@ -1,6 +1,6 @@
 """Glyph localization in the Roomba source: frames rendered along a known path, drifting odometry.
 
-The frames are rendered by ``remmerg.glyphs.render_ceiling_view`` from the true
+The frames are rendered by ``remmerg.robot_side.glyphs.render_ceiling_view`` from the true
 poses and written to a directory, which the real frame source replays on a
 hand-driven clock; the Roomba is a fake whose odometry drifts (scale and yaw
 bias), so the fused pose can be compared with both the truth and odometry.
@@ -19,8 +19,8 @@ from remmerg.node.robot_config import RobotConfig
 from remmerg.node.roomba import SensorFrame
 from remmerg.node.sources import RoombaSource
 
-from remmerg.glyphs import GlyphMap, render_ceiling_view
-from remmerg.transform import Rigid2D
+from remmerg.maps.transform import Rigid2D
+from remmerg.robot_side.glyphs import GlyphMap, render_ceiling_view
 
 FPS = 10.0
 STEPS = 40

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from remmerg.errors import MapFormatError
-from remmerg.evalim import evalim
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from remmerg.sim import (
+from remmerg.local_merging.evalim import evalim
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from remmerg.maps.transform import Rigid2D
+from remmerg.robot_side.sim import (
     DiffDrive,
     OdometryNoise,
     RangeSensor,
@@ -20,7 +21,6 @@ from remmerg.sim import (
     generate_rooms,
     start_poses,
 )
-from remmerg.transform import Rigid2D
 
 
 def room(size: float = 4.0, res: float = 0.05, origin: Rigid2D | None = None) -> OccupancyGrid:
@@ -196,7 +196,7 @@ def test_range_robot_and_variable_dt():
 
 
 def test_explorer_backs_up_then_turns_away_from_the_bump():
-    from remmerg.explorer import Explorer, ExplorerParams
+    from remmerg.robot_side.explorer import Explorer, ExplorerParams
 
     p = ExplorerParams(wall_probability=0.0)
     ex = Explorer(RobotGeometry(), p, np.random.default_rng(0))
@@ -209,7 +209,7 @@ def test_explorer_backs_up_then_turns_away_from_the_bump():
 
 
 def test_explorer_wall_mode_arcs_toward_the_wall():
-    from remmerg.explorer import Explorer, ExplorerParams
+    from remmerg.robot_side.explorer import Explorer, ExplorerParams
 
     ex = Explorer(RobotGeometry(), ExplorerParams(wall_probability=1.0), np.random.default_rng(1))
     ex.command(0.0, 0.02, -0.6)  # contact on the right: the wall is on the right

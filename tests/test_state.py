@@ -8,13 +8,13 @@ import msgpack
 import pytest
 
 from remmerg.codec.state import STATE_SCHEMA, pack_state, state_from_bytes, unpack_state
-from remmerg.engine import Engine, EngineParams
 from remmerg.errors import WireFormatError
-from remmerg.events import Event
-from remmerg.grid import FREE, OccupancyGrid
-from remmerg.merger import LocalMerger, MergeResult
-from remmerg.transform import Rigid2D
-from remmerg.tree import PROPOSAL, Hypothesis
+from remmerg.global_merging.engine import Engine, EngineParams
+from remmerg.global_merging.events import Event
+from remmerg.global_merging.tree import PROPOSAL, Hypothesis
+from remmerg.local_merging.local_merger import LocalMerger, MergeResult
+from remmerg.maps.grid import FREE, OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 
 class Nothing(LocalMerger):

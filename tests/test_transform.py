@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array, warp_grid
-from remmerg.transform import Rigid2D, wrap_angle
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array, warp_grid
+from remmerg.maps.transform import Rigid2D, wrap_angle
 
 coords = st.floats(-1e3, 1e3)
 angles = st.floats(-10.0, 10.0)

@@ -9,8 +9,7 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
-from remmerg.transform import Rigid2D
-from remmerg.tree import (
+from remmerg.global_merging.tree import (
     DELETED,
     PROPOSAL,
     Hypothesis,
@@ -19,6 +18,7 @@ from remmerg.tree import (
     RejectedList,
     hypothesis_id,
 )
+from remmerg.maps.transform import Rigid2D
 
 CELL = 0.05
 

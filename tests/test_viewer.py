@@ -15,7 +15,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from remmerg.tools.bench_viewer import encode_tree_dict, synthetic_fleet
+from remmerg.tools.benchmarks.viewer import encode_tree_dict, synthetic_fleet
 from remmerg.tools.viewer import Viewer, _finish_snapshot, main, make_server
 from remmerg.tools.viewer_model import (
     COLOURS,
@@ -29,9 +29,9 @@ from remmerg.tools.viewer_model import (
 from remmerg.tools.viewer_snapshot import snapshot_image, write_snapshot
 
 from remmerg.codec.wire import encode_map
-from remmerg.grid import OCCUPIED, OccupancyGrid
-from remmerg.render import render_roots
-from remmerg.transform import Rigid2D
+from remmerg.maps.grid import OCCUPIED, OccupancyGrid
+from remmerg.maps.render import render_roots
+from remmerg.maps.transform import Rigid2D
 
 FLEET = "default"
 

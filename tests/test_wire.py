@@ -20,8 +20,8 @@ from remmerg.codec.wire import (
     encode_tree,
 )
 from remmerg.errors import WireFormatError
-from remmerg.grid import OccupancyGrid
-from remmerg.transform import Rigid2D
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 SUMMARY = {
     "hypotheses": [{"id": "h1", "left": "a", "right": "b", "x": 1.0, "y": -2.0, "yaw": 0.25,

@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("remmerg.tools.demo", "the whole distributed system on loopback, with the viewer"),
     "view": ("remmerg.tools.viewer", "live web viewer of a fleet's global map"),
     "robot": ("remmerg.node.robot", "robot node: map and publish a local map over Zenoh"),
-    "merger": ("remmerg.node.merger", "merger node: run ReMMerg and publish the hypothesis tree"),
+    "merger": ("remmerg.node.merge_service_process", "merger node: run ReMMerg and publish the hypothesis tree"),
     "router": ("remmerg.node.router", "a Zenoh router for fleets spanning several machines"),
     "emulator": ("remmerg.tools.roomba_emulator", "a fake Roomba on a pseudo-terminal (Open Interface)"),
 }

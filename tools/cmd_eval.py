@@ -14,7 +14,7 @@ from pathlib import Path
 
 from remmerg.tools.common import ArgumentParser, UsageError, check_map_file, cli_entry, print_json
 
-from remmerg.evalim import (
+from remmerg.local_merging.evalim import (
     DEFAULT_D_MAX,
     DEFAULT_MIN_OVERLAP,
     DEFAULT_MIN_OVERLAP_FRACTION,
@@ -22,8 +22,8 @@ from remmerg.evalim import (
     EvalResult,
     evalim,
 )
-from remmerg.mapio import read_map
-from remmerg.transform import Rigid2D
+from remmerg.maps.mapio import read_map
+from remmerg.maps.transform import Rigid2D
 
 PROG = "remmerg eval"
 

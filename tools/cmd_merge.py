@@ -29,12 +29,12 @@ from remmerg.tools.common import (
     write_trinary,
 )
 
-from remmerg.engine import Engine, EngineParams
-from remmerg.evalim import DEFAULT_D_MAX
-from remmerg.grid import OccupancyGrid
-from remmerg.mapio import map_id, read_map
-from remmerg.merger import DEFAULT_HSET, DEFAULT_THRESHOLD, available_mergers
-from remmerg.render import render_roots
+from remmerg.global_merging.engine import Engine, EngineParams
+from remmerg.local_merging.evalim import DEFAULT_D_MAX
+from remmerg.local_merging.local_merger import DEFAULT_HSET, DEFAULT_THRESHOLD, available_mergers
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.mapio import map_id, read_map
+from remmerg.maps.render import render_roots
 
 PROG = "remmerg merge"
 YAML_SUFFIXES = (".yaml", ".yml")

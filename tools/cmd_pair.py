@@ -30,10 +30,9 @@ from remmerg.tools.common import (
     print_json,
 )
 
-from remmerg.acceptance import AcceptRule, Verdict, judge
-from remmerg.evalim import DEFAULT_D_MAX
-from remmerg.mapio import read_map
-from remmerg.merger import (
+from remmerg.local_merging.acceptance import AcceptRule, Verdict, judge
+from remmerg.local_merging.evalim import DEFAULT_D_MAX
+from remmerg.local_merging.local_merger import (
     DEFAULT_HSET,
     DEFAULT_THRESHOLD,
     MergeOptions,
@@ -41,6 +40,7 @@ from remmerg.merger import (
     available_mergers,
     get_merger,
 )
+from remmerg.maps.mapio import read_map
 
 PROG = "remmerg pair"
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, NoReturn, TypeVar
 from remmerg.errors import RemmergError
 
 if TYPE_CHECKING:
-    from remmerg.grid import OccupancyGrid
+    from remmerg.maps.grid import OccupancyGrid
 
 T = TypeVar("T")
 
@@ -43,9 +43,9 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def add_guard_options(p: argparse.ArgumentParser) -> None:
     """``--ambiguity``, ``--accept-overlap`` and ``--min-constraint``: the guards of
-    the acceptance rule (:class:`remmerg.acceptance.AcceptRule`), shared by ``pair``
+    the acceptance rule (:class:`remmerg.local_merging.acceptance.AcceptRule`), shared by ``pair``
     and ``merge``."""
-    from remmerg.acceptance import AcceptRule
+    from remmerg.local_merging.acceptance import AcceptRule
 
     rule = AcceptRule()
     p.add_argument("--ambiguity", type=float, default=rule.ambiguity, metavar="A",
@@ -100,8 +100,8 @@ def write_trinary(grid: OccupancyGrid, path: Path) -> Path:
     """Write the tri-state view as a standard map_saver file: PGM 0 / 254 / 205 and the
     default thresholds (0.65 / 0.196), whatever thresholds the grid carries, so any
     ROS tool reads it exactly as remmerg does."""
-    from remmerg.grid import OccupancyGrid as Grid
-    from remmerg.mapio import write_map
+    from remmerg.maps.grid import OccupancyGrid as Grid
+    from remmerg.maps.mapio import write_map
 
     return write_map(Grid.from_states(grid.states(), grid.resolution, grid.origin), path)
 

@@ -31,10 +31,17 @@ from typing import Any
 import numpy as np
 
 from remmerg.errors import MapFormatError
-from remmerg.grid import OccupancyGrid
-from remmerg.mapio import read_map, write_map
-from remmerg.sim import OdometryNoise, RangeSensor, SimRobot, World, generate_rooms, start_poses
-from remmerg.transform import Rigid2D
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.mapio import read_map, write_map
+from remmerg.maps.transform import Rigid2D
+from remmerg.robot_side.sim import (
+    OdometryNoise,
+    RangeSensor,
+    SimRobot,
+    World,
+    generate_rooms,
+    start_poses,
+)
 
 from .common import (
     ArgumentParser,

@@ -228,7 +228,7 @@ def _remove_previous_roots(out: Path) -> None:
 
 def _write_outputs(out: Path, world: str, work: Path, col: Collector) -> dict[str, Any]:
     """DIR/tree.json, DIR/truth.json and DIR/ROOT.yaml/.pgm of every root."""
-    from remmerg.render import render_roots
+    from remmerg.maps.render import render_roots
 
     out.mkdir(parents=True, exist_ok=True)
     _remove_previous_roots(out)
@@ -356,9 +356,9 @@ def _check_config(cfg: DemoConfig) -> None:
         _positive(name.replace("_", "-"), getattr(cfg, name))
     if not 0 <= cfg.port <= 65535:
         raise UsageError(f"--port must lie in [0, 65535], got {cfg.port}")
-    from remmerg.node.merger import _engine_params
+    from remmerg.node.merge_service_process import _engine_params
 
-    from remmerg.engine import EngineParams
+    from remmerg.global_merging.engine import EngineParams
 
     params = _engine_params(cfg.param)  # NodeUsageError (exit 2) on a bad NAME=VALUE
     try:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from remmerg.sim import RangeSensor
+from remmerg.robot_side.sim import RangeSensor
 
 from .common import ArgumentParser, cli_entry
 from .dataset import add_fleet_args, run_fleet_command

@@ -4,7 +4,7 @@ The viewer subscribes to ``remmerg/FLEET/tree`` and ``remmerg/FLEET/map/*`` (and
 queries both at start, so it shows the current state at once however late it
 starts), watches the liveliness tokens under ``remmerg/FLEET/alive/**``, and
 rebuilds every root's global map from the merger's hypothesis tree and the
-robots' own local maps with :func:`remmerg.render.render_global` — never from a
+robots' own local maps with :func:`remmerg.maps.render.render_global` — never from a
 merged map shipped by anyone. The page is served on 127.0.0.1 by the standard
 library's HTTP server; updates are pushed with Server-Sent Events.
 

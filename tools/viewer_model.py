@@ -24,8 +24,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from remmerg.grid import OccupancyGrid
-from remmerg.transform import Rigid2D
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 __all__ = ["MapEntry", "ViewerModel", "COLOURS", "SHADES", "colourize", "shade", "crop_known", "png_bytes", "tree_nodes"]
 
@@ -229,7 +229,7 @@ class ViewerModel:
     ----------
     render
         ``render(maps, poses) -> OccupancyGrid`` fusing maps placed by poses on one
-        canvas (:func:`remmerg.render.render_global`); injectable for tests.
+        canvas (:func:`remmerg.maps.render.render_global`); injectable for tests.
     max_pixels
         Largest displayed side of a picture; bigger maps are downscaled (INTER_AREA).
     log_len
@@ -239,7 +239,7 @@ class ViewerModel:
     def __init__(self, render: Renderer | None = None, *, fleet: str = "default",
                  max_pixels: int = 2048, log_len: int = 40) -> None:
         if render is None:
-            from remmerg.render import render_global
+            from remmerg.maps.render import render_global
 
             render = render_global
         self.render = render

@@ -13,9 +13,9 @@ from typing import Any
 
 import msgpack
 
-from ..engine import STATE_SCHEMA, Engine
 from ..errors import WireFormatError
-from ..merger import LocalMerger
+from ..global_merging.engine import STATE_SCHEMA, Engine
+from ..local_merging.local_merger import LocalMerger
 
 __all__ = ["STATE_SCHEMA", "pack_state", "unpack_state", "state_from_bytes"]
 

@@ -68,8 +68,8 @@ import msgpack
 import numpy as np
 
 from ..errors import MapFormatError, WireFormatError
-from ..grid import OccupancyGrid, states_from_logodds
-from ..transform import Rigid2D
+from ..maps.grid import OccupancyGrid, states_from_logodds
+from ..maps.transform import Rigid2D
 
 __all__ = [
     "SCHEMA",

@@ -106,8 +106,8 @@ SHARED_WORLD = Path(__file__).resolve().parents[3] / "shared" / "maps" / "freibu
 def _world_states() -> np.ndarray:
     """A real floor plan at 0.1 m (freiburg_101 from ../shared/maps), cropped to its known
     part; a generated building when the shared maps are not next to the repository."""
-    from remmerg.mapio import read_map
-    from remmerg.sim import generate_rooms
+    from remmerg.maps.mapio import read_map
+    from remmerg.robot_side.sim import generate_rooms
 
     if not SHARED_WORLD.is_file():
         # 2 x 4 rooms with 5 boxes each: distinct enough that the engine's ambiguity
@@ -123,8 +123,8 @@ def _world_states() -> np.ndarray:
 def write_fleet_maps(out: Path, n: int = 3) -> list[Path]:
     """n overlapping crops along the plan's long side (half of it each, 65 % for two),
     rotated by k * 90 deg."""
-    from remmerg.grid import OccupancyGrid
-    from remmerg.mapio import write_map
+    from remmerg.maps.grid import OccupancyGrid
+    from remmerg.maps.mapio import write_map
 
     out.mkdir(parents=True, exist_ok=True)
     s = _world_states()

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from remmerg.mapio import read_map
-from remmerg.transform import Rigid2D
+from remmerg.maps.mapio import read_map
+from remmerg.maps.transform import Rigid2D
 
 from .conftest import wait_for
 

@@ -17,8 +17,8 @@ import pytest
 import yaml
 from remmerg.node.robot_config import RobotConfig
 
-from remmerg.glyphs import GlyphMap, render_ceiling_view
-from remmerg.transform import Rigid2D
+from remmerg.maps.transform import Rigid2D
+from remmerg.robot_side.glyphs import GlyphMap, render_ceiling_view
 
 from .conftest import read_json, wait_for
 from .roomba_rig import roomba_rig

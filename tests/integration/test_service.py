@@ -27,8 +27,8 @@ from remmerg.codec.wire import (
     map_key,
     tree_key,
 )
-from remmerg.grid import UNKNOWN
-from remmerg.render import render_roots
+from remmerg.maps.grid import UNKNOWN
+from remmerg.maps.render import render_roots
 
 from .conftest import Fleet, wait_for
 

@@ -37,7 +37,7 @@ def _free_port() -> int:
 
 
 def _fleet():
-    from remmerg.tools.bench_viewer import synthetic_fleet
+    from remmerg.tools.benchmarks.viewer import synthetic_fleet
 
     maps, tree, poses = synthetic_fleet(N_ROBOTS, CELLS, seed=SEED, roots=2)
     tree = {**tree, "fleet": FLEET, "merger_id": "feed", "stamp": 1.0}
@@ -57,7 +57,7 @@ def _tree_v2(tree: dict) -> dict:
 def feed_main(port: int) -> None:
     """Publish on command (stdin JSON lines), answer queries with the latest, hold tokens."""
     from remmerg.node.session import ZenohOptions, open_session, publisher
-    from remmerg.tools.bench_viewer import encode_tree_dict
+    from remmerg.tools.benchmarks.viewer import encode_tree_dict
 
     from remmerg.codec.wire import encode_map
 
@@ -228,7 +228,7 @@ def _expected_pictures(maps_sent: set[str], tree: dict) -> dict[str, np.ndarray]
     from remmerg.tools.viewer_model import colourize, crop_known
 
     from remmerg.codec.wire import decode_map, encode_map
-    from remmerg.render import render_roots
+    from remmerg.maps.render import render_roots
 
     maps, _, poses = _fleet()
     wire = {r: decode_map(encode_map(r, 1, maps[r], fleet=FLEET, pose=poses[r], stamp=1.0)).grid
@@ -340,9 +340,9 @@ def test_viewer_page_follows_the_fleet(tmp_path):
 
 def _write_stages(out: Path) -> tuple[list[Path], dict[str, int]]:
     """Each robot replays two stages: its map with the left half unknown, then all of it."""
-    from remmerg.tools.bench_viewer import synthetic_fleet
+    from remmerg.tools.benchmarks.viewer import synthetic_fleet
 
-    from remmerg.mapio import write_map
+    from remmerg.maps.mapio import write_map
 
     maps, _, _ = synthetic_fleet(3, 120, seed=11)
     dirs = []
@@ -379,7 +379,7 @@ def test_viewer_against_merger_and_robots(tmp_path):
     """Real robot and merger processes: the page shows the merger's latest tree, rebuilt."""
     from remmerg.tools.viewer_model import colourize, crop_known
 
-    from remmerg.render import render_roots
+    from remmerg.maps.render import render_roots
 
     zport = _free_port()
     dirs, known = _write_stages(tmp_path / "fleet")

@@ -1,0 +1,237 @@
+"""The acceptance rule: when is a local merge's best candidate believed?
+
+The thesis accepts the best candidate of a local merge when its EvaLIM score
+reaches the threshold (0.95). On real buildings that alone lets wrong merges
+through, and they are always of two kinds (docs/bench/pair.md, merge.md):
+
+* **ambiguous placements** -- a half-turn in a symmetric hall, or a shift by one
+  period of a repeated structure (warehouse aisles, rows of identical offices),
+  scoring as well as the truth: EvaLIM cannot tell them apart, so neither can we;
+* **thin overlaps** -- two maps that share a few metres of corridor fit
+  somewhere, and a small overlap fits well by chance;
+* **degenerate overlaps** -- the walls the maps share all run one way (a stretch
+  of corridor, the long side of a row of shelves), so nothing holds the placement
+  along them and a small feature that repeats (pillars, shelf bays) decides it.
+
+So a candidate at or above the threshold is *refused* (not rejected: the pair is
+tried again when its maps change) when a distinct placement scores within
+``ambiguity`` of it, or when the maps share less than ``accept_overlap`` of the
+smaller map's known cells, or when the shared walls constrain the placement in
+one direction only (:func:`remmerg.constraint.constraint_ratio` below
+``min_constraint``). Rival placements are the merger's other candidates,
+and *probes* of the winner built by :mod:`remmerg.rivals` (half-turn about the
+overlap, shifts by the first map's repeat vectors), which a merger returning one
+consensus placement never scores.
+
+Both the engine (:mod:`remmerg.engine`) and ``remmerg pair`` apply this rule;
+``AcceptRule.thesis()`` is the thesis's bare threshold.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+
+from ..maps.grid import OccupancyGrid
+from ..maps.transform import Rigid2D
+from .constraint import DEFAULT_MIN_CONSTRAINT, constraint_ratio
+from .evalim import EvalResult
+from .features import refine
+from .local_merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merger
+from .rivals import probe_rival
+
+__all__ = ["AcceptRule", "Verdict", "best_rival", "guard", "judge", "pinned", "probe_score"]
+
+
+@dataclass(frozen=True, slots=True)
+class AcceptRule:
+    """Parameters of the acceptance rule (defaults: the project's; see module doc).
+
+    ``rival_cells`` / ``rival_degrees``: how far a placement must be from the
+    best to count as a rival; ``rival_overlap``: the share of the smaller map a
+    rival must overlap to count (0: any that scores); ``probe_periods``: repeat
+    vectors of the first map probed, each with both signs; ``probe_fits``: other
+    fits of the second map on the first (:func:`remmerg.rivals.other_fits`) probed;
+    ``rival_mergers``: mergers asked for a second opinion (their candidates are
+    rivals) when another merger produced the best -- one returning a single
+    consensus placement offers no rival of its own; ``margin_overlap``: below this
+    overlap share the ambiguity margin grows as ``ambiguity * margin_overlap /
+    overlap`` (less shared map, less evidence: a clearer win is asked; 0: fixed);
+    ``min_constraint``: the least ratio of the weaker to the stronger direction in
+    which the shared walls pin the placement (:mod:`remmerg.constraint`; 0: no test).
+    """
+
+    threshold: float = DEFAULT_THRESHOLD
+    ambiguity: float = 0.05
+    accept_overlap: float = 0.2
+    probe_rivals: bool = True
+    probe_periods: int = 2
+    probe_fits: int = 0
+    rival_cells: float = 10.0
+    rival_degrees: float = 10.0
+    rival_overlap: float = 0.2
+    rival_mergers: tuple[str, ...] = ("hough",)
+    margin_overlap: float = 0.0
+    min_constraint: float = DEFAULT_MIN_CONSTRAINT
+
+    @classmethod
+    def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
+        """The thesis's rule: the bare threshold, no guard."""
+        return cls(threshold=threshold, ambiguity=0.0, accept_overlap=0.0, probe_rivals=False,
+                   rival_mergers=(), min_constraint=0.0)
+
+    @property
+    def guarded(self) -> bool:
+        return self.ambiguity > 0 or self.accept_overlap > 0 or self.min_constraint > 0
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """The rule applied to one best candidate.
+
+    ``accepted``: score >= threshold and no guard refused it; ``refusal``: why a
+    candidate at or above the threshold is not accepted ("" otherwise);
+    ``note``: the evidence (best rival's score, overlap share) for the log.
+    """
+
+    accepted: bool
+    score: float | None
+    threshold: float
+    rival: float | None = None
+    overlap_fraction: float | None = None
+    refusal: str = ""
+    note: str = ""
+
+    @property
+    def reason(self) -> str:
+        """One line for a person: why accepted, refused or not reached."""
+        if self.score is None:
+            return "no candidate"
+        if self.refusal:
+            return f"refused: {self.refusal}"
+        sep = f"; {self.note}" if self.note else ""
+        if self.accepted:
+            return f"score {self.score:.3f} >= {self.threshold:.3f}{sep}"
+        return f"best candidate {self.score:.3f} < threshold {self.threshold:.3f}"
+
+
+def best_rival(scored: Iterable[tuple[Rigid2D, float]], best: Rigid2D, *, dist: float,
+               angle: float) -> float | None:
+    """Highest score among placements farther than ``dist`` metres or ``angle``
+    radians from ``best``; None when there is none."""
+    others = [s for t, s in scored if not t.close_to(best, dist=dist, angle=angle)]
+    return max(others) if others else None
+
+
+def probe_score(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: OccupancyGrid,
+                t: Rigid2D, score: float, rule: AcceptRule,
+                counts: Callable[[EvalResult], bool], cell: float | None = None) -> float | None:
+    """Score of the best probed rival of ``t`` (:func:`remmerg.rivals.probe_rival`)
+    that is distinct from ``t`` and ``counts`` (overlaps enough); None if none."""
+    cell = cell or max(a.resolution, b.resolution)
+    dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
+    found = probe_rival(
+        evaluate, a, b, t, periods=rule.probe_periods, fits=rule.probe_fits, min_dist=dist,
+        distinct=lambda q, r: not q.close_to(t, dist=dist, angle=angle) and counts(r),
+        floor=score - rule.ambiguity - 0.1,
+        refine=lambda ev, start: refine(ev, start, cell, steps=((2.0, 1.0), (1.0, 0.5)),
+                                        max_moves=4))
+    return None if found is None else found[0]
+
+
+def guard(score: float, rival: float | None, overlap_fraction: float | None,
+          rule: AcceptRule) -> tuple[str, str]:
+    """(note, refusal) for a candidate at or above the threshold: refusal is why
+    a guard refuses it ("" when none does), note the evidence."""
+    note = "" if rival is None else f"best distinct rival {rival:.3f}"
+    margin = rule.ambiguity
+    if rule.margin_overlap > 0 and overlap_fraction:
+        margin *= max(1.0, rule.margin_overlap / overlap_fraction)
+    if rule.ambiguity > 0 and rival is not None and rival > score - margin:
+        return note, f"ambiguous: {note} within {margin:.3f}"
+    if rule.accept_overlap > 0 and overlap_fraction is not None:
+        note += f"{'; ' if note else ''}overlap {100 * overlap_fraction:.0f}% of the smaller map"
+        if overlap_fraction < rule.accept_overlap:
+            return note, f"{note} < {100 * rule.accept_overlap:.0f}%"
+    return note, ""
+
+
+def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptRule | None = None,
+          *, options: MergeOptions | None = None,
+          evaluate: Callable[[Rigid2D], EvalResult] | None = None,
+          extra: Sequence[tuple[Rigid2D, float, int]] = (), cell: float | None = None,
+          rejected: Sequence[Rigid2D] = ()) -> Verdict:
+    """Apply the acceptance rule to ``result``'s best candidate (b placed in a).
+
+    Parameters
+    ----------
+    a, b
+        The maps the result was proposed for.
+    result
+        A local merger's result (candidates best first).
+    rule
+        The rule; default :class:`AcceptRule` ().
+    options
+        EvaLIM options for the probes (default: :class:`MergeOptions` ()).
+    evaluate
+        EvaLIM of one transform of this pair, when the caller has one cached.
+    extra
+        More rival placements (transform, score, overlap cells), e.g. another
+        merger's candidates; they count only where they overlap ``rule.rival_overlap``
+        of the smaller map (as probes do; the merger's own candidates always count).
+    cell
+        Metres per cell for the rival distance (default: the coarser map's).
+    rejected
+        The pair's rejected transforms, handed to the second-opinion mergers.
+
+    Returns
+    -------
+    Verdict
+    """
+    rule = rule or AcceptRule()
+    best = result.best
+    if best is None:
+        return Verdict(False, None, rule.threshold)
+    if best.score < rule.threshold or not rule.guarded:
+        return Verdict(best.score >= rule.threshold, best.score, rule.threshold)
+    smaller = max(1, min(a.known_count(), b.known_count()))
+
+    def counts(overlap: int) -> bool:
+        return rule.rival_overlap <= 0 or overlap >= rule.rival_overlap * smaller
+
+    cell = cell or max(a.resolution, b.resolution)
+    dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
+    pool = [(c.transform, c.score) for c in result.candidates[1:]]
+    won = best.merger or result.merger
+    opinions = [(c.transform, c.score, c.overlap_cells) for name in rule.rival_mergers
+                if rule.ambiguity > 0 and name != won
+                for c in get_merger(name).propose(a, b, rejected, options).candidates]
+    pool += [(t, s) for t, s, n in (*extra, *opinions) if counts(n)]
+    rival = best_rival(pool, best.transform, dist=dist, angle=angle)
+    if rule.ambiguity > 0 and rule.probe_rivals:
+        ev = evaluate or (options or MergeOptions()).evaluator(a, b).evaluate
+        probed = probe_score(ev, a, b, best.transform, best.score, rule,
+                             lambda r: counts(r.overlap_cells), cell)
+        if probed is not None and (rival is None or probed > rival):
+            rival = probed
+    frac = best.overlap_cells / smaller
+    note, refusal = guard(best.score, rival, frac, rule)
+    if not refusal:
+        note, refusal = pinned(a, b, best.transform, rule, note)
+    return Verdict(not refusal, best.score, rule.threshold, rival, frac, refusal, note)
+
+
+def pinned(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, rule: AcceptRule,
+           note: str = "") -> tuple[str, str]:
+    """(note, refusal) of the degeneracy test (:mod:`remmerg.constraint`) for b
+    placed in a by ``t``: ``note`` extended with the constraint ratio, refusal
+    "" unless the ratio is below ``rule.min_constraint`` (0: no test)."""
+    if rule.min_constraint <= 0:
+        return note, ""
+    ratio, _ = constraint_ratio(a, b, t)
+    note += f"{'; ' if note else ''}constraint {ratio:.2f}"
+    if ratio >= rule.min_constraint:
+        return note, ""
+    return note, (f"degenerate overlap: the shared walls pin the placement in one "
+                  f"direction only (constraint {ratio:.2f} < {rule.min_constraint:.2f})")

@@ -1,0 +1,437 @@
+"""Benchmark of the ReMMerg engine: ``tools/bench merge [--json] [...]``.
+
+Part 1, quality (thesis 5.2-5.3): fleets of 5-9 simulated robots mapping each
+world of ../shared/maps (``tools.dataset.make_fleet``, 5 growing stages, as the
+thesis staged its maps), merged by the engine with ``--steps`` iterations after
+each stage. Per fleet: the largest hypothesis as % of the maps, hypotheses of the
+final tree that are incorrect, every merge ever accepted and how many of them were
+later deleted (the thesis's "rejected hypotheses %").
+
+A hypothesis <A, B, T> is incorrect when, at the centroid of B's known cells, T
+and the true transform (from the dataset's truth) differ by more than
+``--tol-cells`` cells, or their yaws by more than ``--tol-deg`` degrees; "gross"
+counts those off by more than 10 cells or 10 degrees (wrong merges, as opposed to
+a few cells of the robots' own odometry drift). "Largest right" counts only the
+maps placed right relative to each other (joined through hypotheses that are not
+gross-wrong): a wrong merge adds to "largest", never to it.
+
+Part 2, speed: one engine iteration for 16 robots with maps of 1000 x 1000 cells
+(windows of the largest world in random frames): a full tree re-evaluated after
+every map changed, an iteration with nothing changed, and one local merge.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from remmerg.tools.common import shared_maps
+
+from remmerg.global_merging.engine import Engine, EngineParams
+from remmerg.global_merging.tree import Hypothesis
+from remmerg.local_merging.local_merger import available_mergers
+from remmerg.maps.grid import UNKNOWN, Lattice, OccupancyGrid, warp_array
+from remmerg.maps.mapio import read_map
+from remmerg.maps.transform import Rigid2D
+
+MAPS = shared_maps()
+WORLDS = ["freiburg_079", "freiburg_101", "hbrs_athome_lab", "intel_lab", "rplidar_office",
+          "sim_nav2_warehouse", "willow_garage"]
+
+
+@dataclass
+class FleetResult:
+    world: str
+    robots: int
+    seed: int
+    largest: int = 0
+    largest_right: int = 0
+    final_hyps: int = 0
+    incorrect: int = 0
+    gross: int = 0
+    accepted: int = 0
+    deleted: int = 0
+    wrong_accepted: int = 0
+    wrong_deleted: int = 0
+    proposals_rejected: int = 0
+    seconds: float = 0.0
+    worst_err_cells: float = 0.0
+    oracle: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def largest_pct(self) -> float:
+        return 100.0 * self.largest / self.robots
+
+    @property
+    def largest_right_pct(self) -> float:
+        return 100.0 * self.largest_right / self.robots
+
+    @property
+    def rejected_pct(self) -> float:
+        return 100.0 * self.deleted / self.accepted if self.accepted else 0.0
+
+    @property
+    def incorrect_pct(self) -> float:
+        return 100.0 * self.incorrect / self.final_hyps if self.final_hyps else 0.0
+
+
+def centroid(grid: OccupancyGrid) -> np.ndarray:
+    rows, cols = np.nonzero(grid.states() != UNKNOWN)
+    if rows.size == 0:
+        return np.zeros(2)
+    return grid.lattice.cell_to_world(rows.mean(), cols.mean())
+
+
+def error(t: Rigid2D, truth: Rigid2D, at: np.ndarray, res: float) -> tuple[float, float]:
+    """(displacement at ``at`` in cells, yaw difference in degrees)."""
+    d = float(np.linalg.norm(t.apply(at) - truth.apply(at))) / res
+    return d, math.degrees(abs(math.remainder(t.yaw - truth.yaw, 2 * math.pi)))
+
+
+class Judge:
+    """Correctness of hypotheses against a fleet's truth."""
+
+    def __init__(self, fleet: Any, tol_cells: float, tol_deg: float) -> None:
+        self.truth = fleet.truth
+        self.centre = {n: centroid(g) for n, g in fleet.maps.items()}
+        self.res = {n: g.resolution for n, g in fleet.maps.items()}
+        self.tol = (tol_cells, tol_deg)
+
+    def error(self, left_map: str, right_map: str, t: Rigid2D) -> tuple[float, float]:
+        true = self.truth[left_map].inverse() @ self.truth[right_map]
+        return error(t, true, self.centre[right_map], self.res[right_map])
+
+    def wrong(self, left_map: str, right_map: str, t: Rigid2D, *, gross: bool = False) -> bool:
+        d, a = self.error(left_map, right_map, t)
+        lim = (10.0, 10.0) if gross else self.tol
+        return d > lim[0] or a > lim[1]
+
+
+def largest_connected(names: list[str], right_links: list[tuple[str, str]]) -> int:
+    """Largest set of ``names`` connected by ``right_links``: e.g. maps joined through
+    hypotheses that are not gross-wrong (each links its two sides' leftmost maps,
+    whose frames its transform relates)."""
+    parent = {n: n for n in names}
+
+    def find(n: str) -> str:
+        while parent[n] != n:
+            n = parent[n]
+        return n
+
+    for a, b in right_links:
+        parent[find(a)] = find(b)
+    sizes: dict[str, int] = {}
+    for n in names:
+        sizes[find(n)] = sizes.get(find(n), 0) + 1
+    return max(sizes.values()) if sizes else 0
+
+
+def oracle_largest(fleet: Any, params: EngineParams) -> int:
+    """Largest set of maps connected by pairs whose *true* transform scores at or
+    above the threshold on the final maps: what pairwise merging could reach."""
+    names = sorted(fleet.maps)
+    opts = params.merge_options()
+    links = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]
+             if opts.evaluator(fleet.maps[a], fleet.maps[b]).evaluate(
+                 fleet.truth[a].inverse() @ fleet.truth[b]).score >= params.threshold]
+    return largest_connected(names, links)
+
+
+def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace) -> FleetResult:
+    from remmerg.tools.dataset import make_fleet
+
+    grid = read_map(next((MAPS / world).glob("*.yaml")), require_known=True)
+    fleet = make_fleet(grid, robots, seed=seed, duration=args.duration, stages=args.stages)
+    judge = Judge(fleet, args.tol_cells, args.tol_deg)
+    params = EngineParams(merger=args.merger, adaptive=args.adaptive, seed=seed,
+                          component_merging=args.component_merging,
+                          keep_margin=args.keep_margin, ambiguity=args.ambiguity,
+                          accept_overlap=args.accept_overlap, probe_rivals=not args.no_probe,
+                          rival_mergers=tuple(args.rival_mergers), probe_fits=args.probe_fits,
+                          recheck_guard=args.recheck_guard, margin_overlap=args.margin_overlap,
+                          min_constraint=args.min_constraint,
+                          rival_overlap=args.rival_overlap,
+                          recheck_refine=not args.no_retune)
+    eng = Engine(params)
+    res = FleetResult(world, robots, seed)
+    wrong_ids: set[str] = set()
+    t0 = time.perf_counter()
+    for k in range(args.stages):
+        for name, stages in fleet.stages.items():
+            eng.update_map(name, stages[min(k, len(stages) - 1)], k)
+        for _ in range(args.steps):
+            for ev in eng.iterate():
+                if ev.kind == "accept":
+                    res.accepted += 1
+                    lm, rm = eng.tree.leftmost(ev.left), eng.tree.leftmost(ev.right)
+                    if judge.wrong(lm, rm, ev.transform, gross=True):
+                        res.wrong_accepted += 1
+                        wrong_ids.add(ev.hypothesis)
+                elif ev.kind == "delete":
+                    res.deleted += 1
+                    res.wrong_deleted += ev.hypothesis in wrong_ids
+                elif ev.kind == "reject":
+                    res.proposals_rejected += 1
+    res.seconds = time.perf_counter() - t0
+    res.oracle = oracle_largest(fleet, params)
+    summary = eng.summary()
+    res.largest = summary["largest"]
+    res.final_hyps = len(summary["hypotheses"])
+    links = []
+    for h in summary["hypotheses"]:
+        lm, rm = eng.tree.leftmost(h["left"]), eng.tree.leftmost(h["right"])
+        t = Rigid2D(h["x"], h["y"], h["yaw"])
+        res.incorrect += judge.wrong(lm, rm, t)
+        gross = judge.wrong(lm, rm, t, gross=True)
+        res.gross += gross
+        if not gross:
+            links.append((lm, rm))
+        res.worst_err_cells = max(res.worst_err_cells, judge.error(lm, rm, t)[0])
+    res.largest_right = largest_connected(sorted(fleet.maps), links)
+    return res
+
+
+def quality(args: argparse.Namespace) -> list[FleetResult]:
+    out = []
+    worlds = args.worlds or WORLDS
+    for i, world in enumerate(worlds):
+        for seed in range(args.seeds):
+            robots = 5 + (i + seed) % 5
+            r = run_fleet(world, robots, seed + args.first_seed, args)
+            out.append(r)
+            print(f"  {world:18s} robots {robots} seed {seed + args.first_seed}: largest {r.largest}/{robots} "
+                  f"(oracle {r.oracle}), "
+                  f"incorrect {r.incorrect} (gross {r.gross}), {r.seconds:.1f} s",
+                  file=sys.stderr, flush=True)
+    return out
+
+
+# -- speed ------------------------------------------------------------------------
+def window_maps(n: int, size: int, seed: int) -> tuple[dict[str, OccupancyGrid], dict[str, Rigid2D]]:
+    """``n`` maps of ``size`` x ``size`` cells: windows of willow_garage, each in a
+    random frame (p_world = truth p_map)."""
+    world = read_map(MAPS / "willow_garage" / "willow_garage.yaml")
+    rng = np.random.default_rng(seed)
+    res = world.resolution
+    maps, truth = {}, {}
+    h, w = world.shape
+    for i in range(n):
+        frame = Rigid2D(*rng.uniform(-5, 5, 2), rng.uniform(-math.pi, math.pi))
+        cx, cy = world.lattice.cell_to_world(rng.uniform(0.3, 0.7) * h, rng.uniform(0.3, 0.7) * w)
+        centre = frame.inverse().apply(np.array([cx, cy]))
+        lat = Lattice((size, size), res, Rigid2D(centre[0] - size * res / 2,
+                                                 centre[1] - size * res / 2, 0.0))
+        lo = warp_array(world.logodds, world.lattice, lat, frame.inverse(), fill=0.0)
+        name = f"r{i:02d}"
+        maps[name] = OccupancyGrid(lo, res, lat.origin)
+        truth[name] = frame
+    return maps, truth
+
+
+def balanced_tree(eng: Engine, truth: dict[str, Rigid2D]) -> None:
+    """The true hypothesis tree over every map, pairing neighbours level by level."""
+    items = list(truth)
+    while len(items) > 1:
+        nxt = []
+        for a, b in zip(items[::2], items[1::2], strict=False):
+            la, lb = eng.tree.leftmost(a), eng.tree.leftmost(b)
+            t = truth[la].inverse() @ truth[lb]
+            h = Hypothesis.make(a, b, t, 1.0, eng.params.threshold, cell=0.05,
+                                versions=eng._versions_of(a, b))
+            eng.tree.add(h)
+            nxt.append(h.id)
+        if len(items) % 2:
+            nxt.append(items[-1])
+        items = nxt
+
+
+def _timed_iterate(eng: Engine, maps: dict[str, OccupancyGrid] | None = None,
+                   scale: float = 1.0, version: int = 0) -> tuple[float, list[Any]]:
+    """Seconds of one ``eng.iterate()`` and its events, after feeding ``maps``
+    (log-odds times ``scale``, as version ``version``) when given."""
+    for name, g in (maps or {}).items():
+        eng.update_map(name, g if scale == 1.0 else g.with_logodds(g.logodds * scale), version)
+    t0 = time.perf_counter()
+    events = eng.iterate()
+    return time.perf_counter() - t0, events
+
+
+def speed(args: argparse.Namespace) -> dict[str, float]:
+    maps, truth = window_maps(16, 1000, seed=7)
+    eng = Engine(EngineParams(merger=args.merger))
+    for name, g in maps.items():
+        eng.update_map(name, g, 0)
+    balanced_tree(eng, truth)
+    eng.iterate()  # takes the maps in; every hypothesis holds
+    t_reeval, events = _timed_iterate(eng, maps, 1.01, 1)
+    kept = sum(e.kind == "evaluate" for e in events)
+    t_idle, _ = _timed_iterate(eng)
+    # The same, with every hypothesis due for re-judging (as if its maps had grown
+    # by recheck_guard): a fresh local merge and the probes for each.
+    eng._judged = dict.fromkeys(eng.tree.hypotheses, 1)
+    t_rejudge, events = _timed_iterate(eng, maps, 1.02, 2)
+    dropped = sum(e.kind == "delete" for e in events)
+    fresh = Engine(EngineParams(merger=args.merger))
+    t_first, events = _timed_iterate(fresh, maps)
+    attempts = sum(e.kind == "propose" for e in events)
+    accepted = sum(e.kind == "accept" for e in events)
+    return {"reevaluate_15_s": t_reeval, "kept": kept, "idle_s": t_idle,
+            "rejudge_15_s": t_rejudge, "rejudge_dropped": dropped,
+            "first_iteration_s": t_first, "attempts": attempts, "accepted": accepted,
+            "local_merge_s": fresh.t_lok or 0.0}
+
+
+#: Acceptance rules compared by ``--pair-fleets``.
+RULES = {"thesis (no guards)": {"ambiguity": 0.0, "accept_overlap": 0.0},
+         "round 1 guards": {"probe_rivals": False, "rival_mergers": (), "recheck_refine": False},
+         "defaults": {}}
+
+
+def pair_acceptance(cache: Path, seeds: list[str], merger: str) -> dict[str, dict[str, int]]:
+    """Every pair of every cached ``tools/bench pair`` fleet (``*_sSEED_r4_d300``) as
+    a 2-map engine, one iteration, per acceptance rule: accepted merges within 2
+    cells / 3 degrees of the truth (right) and beyond (false; gross beyond 5)."""
+    from remmerg.tools.dataset import load_fleet
+
+    out = {k: {"pairs": 0, "right": 0, "false": 0, "gross": 0} for k in RULES}
+    for d in sorted(cache.glob("*_r4_d300")):
+        if d.name.rsplit("_s", 1)[1].split("_")[0] not in seeds:
+            continue
+        fleet = load_fleet(d)
+        names = sorted(fleet.maps)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                truth = fleet.truth[a].inverse() @ fleet.truth[b]
+                for rule, kw in RULES.items():
+                    eng = Engine(EngineParams(merger=merger, **kw))  # type: ignore[arg-type]
+                    eng.update_map(a, fleet.maps[a], 0)
+                    eng.update_map(b, fleet.maps[b], 0)
+                    out[rule]["pairs"] += 1
+                    for e in eng.iterate():
+                        if e.kind != "accept":
+                            continue
+                        t = e.transform if e.left == a else e.transform.inverse()
+                        d_c, d_a = error(t, truth, centroid(fleet.maps[b]), fleet.maps[b].resolution)
+                        bad = d_c > 2 or d_a > 3
+                        out[rule]["false" if bad else "right"] += 1
+                        out[rule]["gross"] += bad and (d_c > 5 or d_a > 5)
+    return out
+
+
+def print_quality(rows: list[FleetResult]) -> None:
+    print("| world | robots | largest | oracle | largest % | largest right % | final hyps "
+          "| incorrect (>3 cells/3 deg) "
+          "| gross (>10) | accepted ever | deleted (rejected %) | wrong accepted / deleted "
+          "| time s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r.world} | {r.robots} | {r.largest} | {r.oracle} | {r.largest_pct:.1f} "
+              f"| {r.largest_right_pct:.1f} | {r.final_hyps} "
+              f"| {r.incorrect} | {r.gross} | {r.accepted} | {r.deleted} ({r.rejected_pct:.1f}) "
+              f"| {r.wrong_accepted} / {r.wrong_deleted} | {r.seconds:.1f} |")
+    n = len(rows)
+    if n:
+        print(f"| **mean** | {sum(r.robots for r in rows) / n:.1f} | | | "
+              f"**{sum(r.largest_pct for r in rows) / n:.1f}** | "
+              f"**{sum(r.largest_right_pct for r in rows) / n:.1f}** | | "
+              f"{sum(r.incorrect_pct for r in rows) / n:.1f} % | {sum(r.gross for r in rows)} | "
+              f"| {sum(r.rejected_pct for r in rows) / n:.1f} % | | "
+              f"{sum(r.seconds for r in rows) / n:.1f} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tools/bench merge", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--worlds", nargs="*", default=None, help=f"default: {' '.join(WORLDS)}")
+    p.add_argument("--seeds", type=int, default=1, help="fleets per world (default 1)")
+    p.add_argument("--first-seed", type=int, default=1,
+                   help="seed of the first fleet per world (default 1; 101 for held-out fleets)")
+    p.add_argument("--duration", type=float, default=300.0, help="simulated seconds (default 300)")
+    p.add_argument("--stages", type=int, default=5)
+    p.add_argument("--steps", type=int, default=10, help="iterations per stage (default 10)")
+    p.add_argument("--merger", default="auto" if "auto" in available_mergers() else "hough")
+    p.add_argument("--adaptive", action="store_true")
+    p.add_argument("--component-merging", action="store_true")
+    p.add_argument("--keep-margin", type=float, default=0.0)
+    p.add_argument("--ambiguity", type=float, default=EngineParams().ambiguity,
+                   help="refuse a merge whose best distinct rival scores within this margin")
+    p.add_argument("--accept-overlap", type=float, default=EngineParams().accept_overlap,
+                   help="refuse a merge sharing less than this fraction of the smaller map")
+    p.add_argument("--no-probe", action="store_true",
+                   help="no half-turn / period-shift rival probes (the round-1 guard)")
+    p.add_argument("--recheck-guard", type=float, default=EngineParams().recheck_guard,
+                   metavar="G", help="judge a passing hypothesis again by the acceptance rule "
+                   "each time its maps grew by G of their known cells "
+                   f"(default {EngineParams().recheck_guard}; 0: never)")
+    p.add_argument("--min-constraint", type=float, default=EngineParams().min_constraint,
+                   help="refuse placements whose shared walls pin them in one direction only "
+                        f"(default {EngineParams().min_constraint}; 0: no test)")
+    p.add_argument("--margin-overlap", type=float, default=EngineParams().margin_overlap,
+                   metavar="F", help="below this overlap share the ambiguity margin grows as "
+                   f"1/overlap (default {EngineParams().margin_overlap}; 0: fixed margin)")
+    p.add_argument("--probe-fits", type=int, default=EngineParams().probe_fits, metavar="N",
+                   help="also probe the N strongest other fits of the right map on the left "
+                        f"(cross-correlation peaks; default {EngineParams().probe_fits})")
+    p.add_argument("--rival-mergers", nargs="*", default=list(EngineParams().rival_mergers),
+                   help="mergers asked for a rival placement (none: the round-1 guard)")
+    p.add_argument("--rival-overlap", type=float, default=EngineParams().rival_overlap,
+                   help="overlap a probe / second-opinion rival needs (fraction of the smaller map)")
+    p.add_argument("--no-retune", action="store_true",
+                   help="delete a hypothesis under its threshold without retuning it first")
+    p.add_argument("--tol-cells", type=float, default=3.0)
+    p.add_argument("--tol-deg", type=float, default=3.0)
+    p.add_argument("--skip-quality", action="store_true")
+    p.add_argument("--skip-speed", action="store_true")
+    p.add_argument("--json", action="store_true", help="also print the raw numbers as JSON")
+    p.add_argument("--pair-fleets", default=None, metavar="SEEDS",
+                   help="instead: accepted merges per acceptance rule on the cached pair "
+                        "fleets of these comma-separated seeds (tools/bench pair's cache)")
+    p.add_argument("--pair-cache", type=Path, default=Path("/tmp/remmerg-bench-pair"))
+    args = p.parse_args(argv)
+    if args.pair_fleets:
+        res = pair_acceptance(args.pair_cache, args.pair_fleets.split(","), args.merger)
+        print(f"merger {args.merger}, pair fleets of seeds {args.pair_fleets}\n")
+        print("| acceptance rule | pairs | accepted right | false accepts | of them > 5 cells/deg |")
+        print("|---|---|---|---|---|")
+        for rule, r in res.items():
+            print(f"| {rule} | {r['pairs']} | {r['right']} | {r['false']} "
+                  f"({100 * r['false'] / max(r['pairs'], 1):.1f}%) | {r['gross']} |")
+        return 0
+    rows = [] if args.skip_quality else quality(args)
+    print(f"merger {args.merger}, adaptive {args.adaptive}, component merging "
+          f"{args.component_merging}, keep margin {args.keep_margin}, "
+          f"ambiguity {args.ambiguity}, accept overlap {args.accept_overlap}, "
+          f"min constraint {args.min_constraint}, "
+          f"rival probes {not args.no_probe} (other fits {args.probe_fits}), re-judge at growth {args.recheck_guard}, rival mergers {args.rival_mergers}, "
+          f"rival overlap {args.rival_overlap}, retune {not args.no_retune}, "
+          f"{args.stages} stages x {args.steps} steps, duration {args.duration:.0f} s\n")
+    if rows:
+        print_quality(rows)
+    sp = {} if args.skip_speed else speed(args)
+    if sp:
+        print("\n| 16 robots, 1000 x 1000 cells each | seconds |\n|---|---|")
+        print(f"| iteration re-evaluating a full tree (15 hypotheses, {sp['kept']} held) after "
+              f"every map changed | {sp['reevaluate_15_s']:.2f} |")
+        print(f"| iteration with nothing changed | {sp['idle_s']:.4f} |")
+        print(f"| iteration re-evaluating and re-judging the full tree (fresh local merge + "
+              f"probes each; {sp['rejudge_dropped']} dropped) | {sp['rejudge_15_s']:.2f} |")
+        print(f"| first iteration from 16 lone maps: {sp['attempts']} attempts, "
+              f"{sp['accepted']} accepted | {sp['first_iteration_s']:.2f} |")
+        print(f"| running mean of one local merge ({args.merger}), t_lok | "
+              f"{sp['local_merge_s']:.2f} |")
+    if args.json:
+        print(json.dumps({"fleets": [r.__dict__ | {"largest_pct": r.largest_pct} for r in rows],
+                          "speed": sp}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
