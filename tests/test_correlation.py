@@ -9,8 +9,8 @@ import pytest
 from test_features import RES, assert_close, make_pair, room
 
 from remmerg.local_merging.correlation import CorrelationMerger, sharpen, wall_field
-from remmerg.local_merging.features import map_view
 from remmerg.local_merging.local_merger import MergeOptions, get_merger
+from remmerg.local_merging.views import map_view
 from remmerg.maps.grid import FREE, OccupancyGrid
 from remmerg.maps.transform import Rigid2D
 

@@ -11,8 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from remmerg.local_merging.features import FeatureMerger, map_view, rigid_ransac
+from remmerg.local_merging.features import FeatureMerger, rigid_ransac
 from remmerg.local_merging.local_merger import MergeOptions, MergeResult, get_merger
+from remmerg.local_merging.views import map_view
 from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_grid
 from remmerg.maps.transform import Rigid2D
 

@@ -19,7 +19,7 @@ from ..maps.transform import Rigid2D
 from .events import Event
 
 if TYPE_CHECKING:
-    from .engine import Engine
+    from .component_host import ComponentHost as Engine
 
 __all__ = ["attempt_component", "next_component", "tiebreak"]
 

@@ -48,8 +48,8 @@ from typing import Any
 from ..errors import WireFormatError
 from ..local_merging.acceptance import Verdict, judge
 from ..local_merging.evalim import EvalResult, PairEvaluator
-from ..local_merging.features import refine
 from ..local_merging.local_merger import Candidate, LocalMerger, MergeResult, get_merger
+from ..local_merging.refinement import refine
 from ..maps.grid import OccupancyGrid
 from ..maps.render import render_global
 from ..maps.transform import Rigid2D

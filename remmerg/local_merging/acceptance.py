@@ -37,8 +37,8 @@ from ..maps.grid import OccupancyGrid
 from ..maps.transform import Rigid2D
 from .constraint import DEFAULT_MIN_CONSTRAINT, constraint_ratio
 from .evalim import EvalResult
-from .features import refine
 from .local_merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merger
+from .refinement import refine
 from .rivals import probe_rival
 
 __all__ = ["AcceptRule", "Verdict", "best_rival", "guard", "judge", "pinned", "probe_score"]

@@ -37,7 +37,6 @@ import numpy as np
 from ..maps.grid import OccupancyGrid
 from ..maps.transform import Rigid2D
 from .correlation import sharpen_kept
-from .features import pair_views
 from .hough import HoughMerger, HoughParams
 from .local_merger import (
     Candidate,
@@ -48,6 +47,7 @@ from .local_merger import (
     get_merger,
     register_merger,
 )
+from .views import pair_views
 
 __all__ = ["AutoMerger", "DEFAULT_MEMBERS", "DEFAULT_ORDER", "sharpen_best"]
 

@@ -28,8 +28,9 @@ from numpy.typing import NDArray
 from ..maps.grid import OCCUPIED, UNKNOWN, Lattice, OccupancyGrid
 from ..maps.transform import Rigid2D
 from .evalim import EvalResult
-from .features import MapView, WallIcp, pair_views, polish
 from .local_merger import Candidate, LocalMerger, MergeOptions, MergeResult, register_merger
+from .refinement import WallIcp, polish
+from .views import MapView, pair_views
 
 __all__ = ["CorrelationMerger", "sharpen", "sharpen_kept", "wall_field"]
 

@@ -9,9 +9,9 @@ share a metric, so no scale), and is repeated on the remaining matches to give
 several hypotheses, not only the best. Each hypothesis is refined by a small
 EvaLIM hill-climb and scored by EvaLIM.
 
-The module also holds the pieces the other non-Hough mergers share:
-:func:`map_view` (a map cropped to its known cells at a given resolution, with
-its lattice) and :func:`refine` (EvaLIM hill-climbing of one transform).
+The pieces the other non-Hough mergers share live beside it: pair views in
+:mod:`.views`, pose refinement (EvaLIM hill-climb, wall ICP, polish) in
+:mod:`.refinement`.
 """
 
 from __future__ import annotations
@@ -24,79 +24,19 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from ..maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, mask_bbox, warp_array
+from ..maps.grid import FREE, OCCUPIED, OccupancyGrid
 from ..maps.transform import Rigid2D
+from .correlation import sharpen_kept
 from .evalim import EvalResult
 from .local_merger import Candidate, LocalMerger, MergeOptions, MergeResult, register_merger
+from .refinement import MIN_POINTS, WallIcp, kabsch, polish
+from .views import MapView, pair_views, pool_view, world_transform
 
-__all__ = ["FeatureMerger", "MapView", "WallIcp", "map_view", "polish", "pool_view", "refine",
-           "render", "rigid_ransac"]
+__all__ = ["FeatureMerger", "render", "rigid_ransac"]
 
 #: Fewest keypoints per map, and fewest RANSAC inliers per hypothesis, worth trying.
-MIN_KEYPOINTS = 8
+MIN_KEYPOINTS = MIN_POINTS
 MIN_INLIERS = 5
-
-
-@dataclass(frozen=True, slots=True)
-class MapView:
-    """A map's tri-state cells cropped to its known area (plus a margin) at one resolution."""
-
-    states: NDArray[np.int8]
-    lattice: Lattice
-
-    def pixel_to_world(self) -> NDArray[np.float64]:
-        """3x3 matrix from pixel coordinates (x = col, y = row) to the map's world frame."""
-        return self.lattice.pixel_to_world_matrix()
-
-
-def map_view(grid: OccupancyGrid, resolution: float, pad: int = 8) -> MapView | None:
-    """``grid`` at ``resolution`` (nearest cell), cropped to its known cells plus ``pad``.
-
-    Returns None when the map has no known cell.
-    """
-    states, lat = grid.states(), grid.lattice
-    if grid.resolution > resolution * (1 + 1e-9):
-        k = grid.resolution / resolution
-        finer = Lattice((math.ceil(lat.rows * k), math.ceil(lat.cols * k)), resolution, grid.origin)
-        states = warp_array(states, lat, finer, Rigid2D.identity(), fill=UNKNOWN)
-        lat = finer
-    bb = mask_bbox(states != UNKNOWN)
-    if bb is None:
-        return None
-    r0, c0, h, w = bb
-    sub = lat.sub(r0 - pad, c0 - pad, h + 2 * pad, w + 2 * pad)
-    return MapView(warp_array(states, lat, sub, Rigid2D.identity(), fill=UNKNOWN), sub)
-
-
-def pair_views(a: OccupancyGrid, b: OccupancyGrid) -> tuple[MapView, MapView] | None:
-    """Both maps at the finer of their resolutions (:func:`map_view`); None when
-    either has no known cell."""
-    res = min(a.resolution, b.resolution)
-    va, vb = map_view(a, res), map_view(b, res)
-    return None if va is None or vb is None else (va, vb)
-
-
-def pool_view(view: MapView, f: int) -> MapView:
-    """``view`` f times coarser: a cell is occupied if any of its f x f cells is, else
-    free if any is free, else unknown (thin walls survive)."""
-    if f <= 1:
-        return view
-    h, w = view.states.shape
-    hp, wp = -(-h // f) * f, -(-w // f) * f
-    padded = np.full((hp, wp), UNKNOWN, np.int8)
-    padded[:h, :w] = view.states
-    blocks = padded.reshape(hp // f, f, wp // f, f)
-    out = np.full((hp // f, wp // f), UNKNOWN, np.int8)
-    out[(blocks == FREE).any(axis=(1, 3))] = FREE
-    out[(blocks == OCCUPIED).any(axis=(1, 3))] = OCCUPIED
-    lat = Lattice(out.shape, view.lattice.resolution * f, view.lattice.origin)
-    return MapView(out, lat)
-
-
-def world_transform(view_a: MapView, view_b: MapView, pixel: NDArray[np.float64]) -> Rigid2D:
-    """The world transform (b -> a) of a rigid pixel transform (b pixels -> a pixels, 3x3)."""
-    m = view_a.pixel_to_world() @ pixel @ np.linalg.inv(view_b.pixel_to_world())
-    return Rigid2D.from_matrix(m)
 
 
 def render(states: NDArray[np.int8], blur: float = 1.0) -> NDArray[np.uint8]:
@@ -107,121 +47,6 @@ def render(states: NDArray[np.int8], blur: float = 1.0) -> NDArray[np.uint8]:
     if blur > 0:
         return np.asarray(cv2.GaussianBlur(img, (0, 0), blur), np.uint8)
     return img
-
-
-def refine(evaluate: Callable[[Rigid2D], EvalResult], start: Rigid2D, cell: float,
-           *, steps: tuple[tuple[float, float], ...] = ((2.0, 1.0), (1.0, 0.5), (0.5, 0.25)),
-           max_moves: int = 6) -> tuple[Rigid2D, EvalResult]:
-    """Hill-climb ``start`` on the EvaLIM score.
-
-    Parameters
-    ----------
-    evaluate
-        EvaLIM of one transform (e.g. ``PairEvaluator.evaluate``).
-    start
-        Initial transform.
-    cell
-        Metres per cell of the evaluation.
-    steps
-        (cells, degrees) step pairs, coarse to fine; at each, up to ``max_moves``
-        moves to the best of the six neighbours (x, y, yaw, each +/- one step).
-
-    Returns
-    -------
-    tuple
-        The best transform found and its evaluation.
-    """
-    best, res = start, evaluate(start)
-    for d_cells, d_deg in steps:
-        d, a = d_cells * cell, math.radians(d_deg)
-        for _ in range(max_moves):
-            moves = [Rigid2D(best.x + dx, best.y + dy, best.yaw + dyaw)
-                     for dx, dy, dyaw in ((d, 0, 0), (-d, 0, 0), (0, d, 0), (0, -d, 0),
-                                          (0, 0, a), (0, 0, -a))]
-            scored = [(evaluate(m), m) for m in moves]
-            top, t = max(scored, key=lambda s: s[0].score)
-            if top.score <= res.score:
-                break
-            best, res = t, top
-    return best, res
-
-
-class WallIcp:
-    """Point-to-point ICP of b's wall cells onto a's nearest wall cells (one pair).
-
-    Feature and correlation estimates are good to a few cells; EvaLIM is flat
-    within about d_max cells, so it cannot sharpen them. ICP on all wall cells
-    fixes yaw and translation to a fraction of a cell.
-    """
-
-    def __init__(self, va: MapView, vb: MapView, max_points: int = 8000) -> None:
-        occ_a = va.states == OCCUPIED
-        dist, labels = cv2.distanceTransformWithLabels(
-            np.where(occ_a, 0, 1).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-        rows, cols = np.nonzero(occ_a)
-        lut = np.zeros((int(labels.max()) + 1, 2), np.float64)
-        lut[labels[rows, cols]] = np.stack([cols, rows], axis=1)
-        self.dist, self.labels, self.lut = dist, labels, lut
-        self.to_a = np.linalg.inv(va.pixel_to_world())
-        rb, cb = np.nonzero(vb.states == OCCUPIED)
-        if rb.size > max_points:  # an even subsample fits as well, at a fraction of the cost
-            keep = np.linspace(0, rb.size - 1, max_points).astype(np.int64)
-            rb, cb = rb[keep], cb[keep]
-        mb = vb.pixel_to_world()
-        self.wb = np.stack([cb.astype(np.float64), rb.astype(np.float64)], axis=1) \
-            @ mb[:2, :2].T + mb[:2, 2]
-        self.ok = rows.size >= MIN_KEYPOINTS and rb.size >= MIN_KEYPOINTS
-
-    def refine(self, t: Rigid2D, *, iterations: int = 8,
-               gates: tuple[float, ...] = (4.0, 3.0, 2.0, 1.5)) -> Rigid2D:
-        """``t`` (b -> a, world) moved so b's walls fit a's; unchanged if too few pairs."""
-        if not self.ok:
-            return t
-        h, w = self.dist.shape
-        for i in range(iterations):
-            gate = gates[min(i, len(gates) - 1)]
-            m = self.to_a @ t.matrix()
-            p = self.wb @ m[:2, :2].T + m[:2, 2]  # b's walls in a's pixels
-            ix = np.rint(p).astype(np.int64)
-            inside = (ix[:, 0] >= 0) & (ix[:, 0] < w) & (ix[:, 1] >= 0) & (ix[:, 1] < h)
-            p, ix = p[inside], ix[inside]
-            near = self.dist[ix[:, 1], ix[:, 0]] <= gate
-            if near.sum() < MIN_KEYPOINTS:
-                return t
-            q = self.lut[self.labels[ix[near, 1], ix[near, 0]]]
-            delta = _kabsch(q, p[near])  # a pixels -> a pixels
-            t = Rigid2D.from_matrix(np.linalg.inv(self.to_a) @ delta @ self.to_a @ t.matrix())
-            if abs(math.atan2(delta[1, 0], delta[0, 0])) < 1e-4 and np.hypot(*delta[:2, 2]) < 0.02:
-                break
-        return t
-
-
-def polish(cands: list[Candidate], evaluate: Callable[[Rigid2D], EvalResult], cell: float,
-           threshold: float, *, margin: float = 0.03, most: int = 2) -> list[Candidate]:
-    """EvaLIM hill-climb (1 cell / 0.5 deg, then half) of the best ``most`` candidates
-    scoring just below ``threshold`` (within ``margin``): only there can a polish
-    change the merge decision, so the others are left as they are (cost)."""
-    out = sorted(cands, key=lambda c: -c.score)
-    if out and out[0].score >= threshold:
-        return out  # already accepted: a polish could not change the decision
-    near = [i for i, c in enumerate(out) if threshold - margin <= c.score < threshold][:most]
-    for i in near:
-        t, r = refine(evaluate, out[i].transform, cell, steps=((1.0, 0.5), (0.5, 0.25)),
-                      max_moves=3)
-        if r.score > out[i].score:
-            out[i] = Candidate.scored(t, r, out[i].merger)
-    return out
-
-
-def _kabsch(pa: NDArray[np.float64], pb: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Least-squares rigid 3x3 transform taking points pb onto pa."""
-    ca, cb = pa.mean(axis=0), pb.mean(axis=0)
-    qa, qb = pa - ca, pb - cb
-    theta = math.atan2(float(np.sum(qb[:, 0] * qa[:, 1] - qb[:, 1] * qa[:, 0])),
-                       float(np.sum(qb[:, 0] * qa[:, 0] + qb[:, 1] * qa[:, 1])))
-    c, s = math.cos(theta), math.sin(theta)
-    t = ca - np.array([[c, -s], [s, c]]) @ cb
-    return np.array([[c, -s, t[0]], [s, c, t[1]], [0.0, 0.0, 1.0]])
 
 
 def _residuals(hyp: NDArray[np.float64], pa: NDArray[np.float64],
@@ -274,12 +99,12 @@ def rigid_ransac(pa: NDArray[np.float64], pb: NDArray[np.float64], rng: np.rando
         inl = _residuals(hyp[k:k + 1], a, b)[0] < tol * tol
         if inl.sum() < min_inliers:
             break
-        m = _kabsch(a[inl], b[inl])
+        m = kabsch(a[inl], b[inl])
         res = _residuals(np.array([[math.atan2(m[1, 0], m[0, 0]), m[0, 2], m[1, 2]]]), a, b)[0]
         inl = res < tol * tol
         if inl.sum() < min_inliers:
             break
-        out.append((_kabsch(a[inl], b[inl]), int(inl.sum())))
+        out.append((kabsch(a[inl], b[inl]), int(inl.sum())))
         left = left[~inl]
     return out
 
@@ -374,8 +199,6 @@ class FeatureMerger(LocalMerger):
     def _sharpen(self, va: MapView, vb: MapView, cands: list[Candidate],
                  evaluate: Callable[[Rigid2D], EvalResult]) -> list[Candidate]:
         """The best two promising candidates sharpened by full-resolution correlation."""
-        from .correlation import sharpen_kept  # correlation builds on this module
-
         out = sorted(cands, key=lambda c: -c.score)
         for i, c in enumerate(out[:2]):
             if c.score >= 0.85:

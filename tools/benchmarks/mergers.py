@@ -41,13 +41,13 @@ import cv2
 import numpy as np
 from remmerg.tools.common import shared_maps
 
-from remmerg.local_merging.features import refine
 from remmerg.local_merging.local_merger import (
     MergeOptions,
     MergeResult,
     available_mergers,
     get_merger,
 )
+from remmerg.local_merging.refinement import refine
 from remmerg.maps.grid import UNKNOWN, Lattice, OccupancyGrid, warp_grid
 from remmerg.maps.mapio import read_map
 from remmerg.maps.transform import Rigid2D
