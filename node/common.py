@@ -25,7 +25,7 @@ class NodeUsageError(RemmergError, ValueError):
 
 def chunk_arg(name: str, what: str) -> str:
     """Validate an id given on the command line as a key chunk (NodeUsageError if not)."""
-    from remmerg.codec.wire import check_chunk
+    from remmerg.codec.keys import check_chunk
 
     try:
         return check_chunk(name, what)

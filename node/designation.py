@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from remmerg.codec.wire import alive_key, tree_key
+from remmerg.codec.keys import alive_key, tree_key
 
 __all__ = ["Designation", "discover", "settle"]
 

@@ -26,7 +26,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from remmerg.codec.wire import check_chunk, decode_map, decode_tree, encode_tree
+from remmerg.codec.keys import check_chunk
+from remmerg.codec.wire import decode_map, decode_tree, encode_tree
 from remmerg.errors import WireFormatError
 
 from .designation import Designation

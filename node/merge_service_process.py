@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from remmerg.codec.wire import alive_key, map_key, tree_key
+from remmerg.codec.keys import alive_key, map_key, tree_key
 
 from .common import NodeUsageError, chunk_arg, run_cli, setup_logging, stop_on_signals
 from .designation import discover, settle

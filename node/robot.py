@@ -31,7 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from remmerg.codec.wire import alive_key, decode_map, encode_map, map_key
+from remmerg.codec.keys import alive_key, map_key
+from remmerg.codec.wire import decode_map, encode_map
 from remmerg.errors import WireFormatError
 
 from .common import NodeUsageError, chunk_arg, run_cli, setup_logging, stop_on_signals

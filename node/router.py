@@ -25,7 +25,7 @@ from typing import Any
 
 import zenoh
 
-from remmerg.codec.wire import alive_key
+from remmerg.codec.keys import alive_key
 
 from .common import NodeUsageError, chunk_arg, run_cli, setup_logging, stop_on_signals
 from .session import ZenohOptions, add_zenoh_args, open_session, zenoh_config, zenoh_options

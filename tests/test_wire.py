@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from remmerg.codec import wire
+from remmerg.codec import keys, wire
 from remmerg.codec.wire import (
     MapMessage,
     decode_map,
@@ -238,14 +238,14 @@ def test_oversize_and_non_bytes_payloads_are_rejected(monkeypatch):
 
 
 def test_keys_and_ids():
-    assert wire.map_key("f") == "remmerg/f/map/*"
-    assert wire.map_key("f", "r1") == "remmerg/f/map/r1"
-    assert wire.tree_key("f") == "remmerg/f/tree"
-    assert wire.alive_key("f", "robot", "r1") == "remmerg/f/alive/robot/r1"
-    assert wire.robot_of_key("remmerg/f/map/r1") == "r1"
+    assert keys.map_key("f") == "remmerg/f/map/*"
+    assert keys.map_key("f", "r1") == "remmerg/f/map/r1"
+    assert keys.tree_key("f") == "remmerg/f/tree"
+    assert keys.alive_key("f", "robot", "r1") == "remmerg/f/alive/robot/r1"
+    assert keys.robot_of_key("remmerg/f/map/r1") == "r1"
     for bad in ("", "a/b", "a*", "$x", "a b", "x" * 200):
         with pytest.raises(ValueError):
-            wire.check_chunk(bad)
+            keys.check_chunk(bad)
     with pytest.raises(ValueError):
         encode_map("bad/id", 0, _grid(), stamp=0.0)
     with pytest.raises(ValueError):

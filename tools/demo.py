@@ -178,7 +178,7 @@ class Collector:
     def __init__(self, session: Any) -> None:
         from remmerg.node.session import Mailbox
 
-        from remmerg.codec.wire import map_key, tree_key
+        from remmerg.codec.keys import map_key, tree_key
 
         self.box = Mailbox()
         self.session = session
@@ -207,7 +207,7 @@ class Collector:
 
     def refresh(self) -> None:
         """Ask for the latest tree and maps (what was missed while starting up)."""
-        from remmerg.codec.wire import map_key, tree_key
+        from remmerg.codec.keys import map_key, tree_key
 
         self.session.get(tree_key(FLEET), handler=self.box.on_reply, timeout=2.0)
         self.session.get(map_key(FLEET), handler=self.box.on_reply, timeout=2.0)

@@ -7,7 +7,7 @@ payloads, non-finite numbers and garbage bytes all raise
 sender's key, and drops). Unknown extra fields are ignored, so new fields can be
 added without a schema bump; removing or retyping a field bumps ``schema``.
 
-Keys (FLEET and ids are single key chunks, see :func:`check_chunk`)::
+Keys (:mod:`remmerg.codec.keys`; FLEET and ids are single key chunks)::
 
     remmerg/FLEET/map/ROBOT       map message, latest version (put + queryable)
     remmerg/FLEET/tree            tree message, latest version (put + queryable)
@@ -58,8 +58,6 @@ Tree message, schema 1 (``kind: "tree"``)::
 
 from __future__ import annotations
 
-import math
-import re
 import zlib
 from dataclasses import dataclass, field
 from typing import Any
@@ -70,6 +68,20 @@ import numpy as np
 from ..errors import MapFormatError, WireFormatError
 from ..maps.grid import OccupancyGrid, states_from_logodds
 from ..maps.transform import Rigid2D
+from .fields import (
+    MAX_ITEMS,
+    MAX_STR,
+    as_chunk,
+    as_float,
+    as_int,
+    as_pose,
+    as_scalar,
+    as_str,
+    need,
+    need_map,
+    records,
+)
+from .keys import check_chunk
 
 __all__ = [
     "SCHEMA",
@@ -83,58 +95,13 @@ __all__ = [
     "encode_tree",
     "decode_tree",
     "check_envelope",
-    "check_chunk",
-    "map_key",
-    "tree_key",
-    "alive_key",
-    "robot_of_key",
 ]
 
 SCHEMA = 1
 MAX_MAP_BYTES = 32 * 1024 * 1024
 MAX_TREE_BYTES = 16 * 1024 * 1024
 MAX_CELLS = 4096 * 4096
-MAX_ITEMS = 100_000
 MAX_EVENTS = 200
-MAX_STR = 256
-_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
-
-
-# -- keys ---------------------------------------------------------------------
-def check_chunk(name: str, what: str = "name") -> str:
-    """Validate a fleet, robot or node id as one Zenoh key chunk.
-
-    Raises
-    ------
-    ValueError
-        When ``name`` holds anything but letters, digits, ``_ . -`` (1-128 chars).
-    """
-    if not isinstance(name, str) or not _CHUNK.match(name):
-        raise ValueError(f"invalid {what} {name!r}: use 1-128 letters, digits, '_', '.', '-'")
-    return name
-
-
-def map_key(fleet: str, robot: str = "*") -> str:
-    """``remmerg/FLEET/map/ROBOT`` (``ROBOT='*'`` gives the wildcard of all maps)."""
-    return f"remmerg/{check_chunk(fleet, 'fleet')}/map/{robot if robot == '*' else check_chunk(robot, 'robot id')}"
-
-
-def tree_key(fleet: str) -> str:
-    """``remmerg/FLEET/tree``."""
-    return f"remmerg/{check_chunk(fleet, 'fleet')}/tree"
-
-
-def alive_key(fleet: str, role: str = "*", node_id: str = "*") -> str:
-    """``remmerg/FLEET/alive/ROLE/ID`` (``*`` allowed for ROLE and ID)."""
-    parts = [role if role == "*" else check_chunk(role, "role"),
-             node_id if node_id == "*" else check_chunk(node_id, "node id")]
-    return f"remmerg/{check_chunk(fleet, 'fleet')}/alive/{parts[0]}/{parts[1]}"
-
-
-def robot_of_key(key: str) -> str | None:
-    """The last chunk of a ``.../map/ROBOT`` or ``.../alive/ROLE/ID`` key."""
-    tail = str(key).rsplit("/", 1)[-1]
-    return tail if _CHUNK.match(tail) else None
 
 
 # -- messages -----------------------------------------------------------------
@@ -232,12 +199,12 @@ def _inflate(data: bytes, size: int) -> bytes:
 
 
 def _decode_cells(c: Any, rows: int, cols: int) -> np.ndarray:
-    _need_map(c, "cells")
+    need_map(c, "cells")
     enc = c.get("enc")
-    data = _need(c, "data", bytes, "cells")
+    data = need(c, "data", bytes, "cells")
     n = rows * cols
     if enc == "q8z":
-        scale = _float(c.get("scale"), "cells.scale")
+        scale = as_float(c.get("scale"), "cells.scale")
         if not scale > 0:
             raise WireFormatError("cells.scale must be > 0")
         q = np.frombuffer(_inflate(data, n), np.int8).reshape(rows, cols)
@@ -250,7 +217,7 @@ def _decode_cells(c: Any, rows: int, cols: int) -> np.ndarray:
     raise WireFormatError(f"unknown cell encoding {enc!r}")
 
 
-# -- validation helpers -------------------------------------------------------
+# -- envelope -----------------------------------------------------------------
 def _unpack(data: Any, limit: int, kind: str) -> dict[str, Any]:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise WireFormatError(f"{kind} message must be bytes, got {type(data).__name__}")
@@ -267,94 +234,6 @@ def _unpack(data: Any, limit: int, kind: str) -> dict[str, Any]:
     if obj.get("kind") != kind:
         raise WireFormatError(f"expected kind {kind!r}, got {obj.get('kind')!r}")
     return obj
-
-
-def _need(d: dict[str, Any], key: str, typ: type, where: str = "message") -> Any:
-    if key not in d:
-        raise WireFormatError(f"{where} lacks field {key!r}")
-    v = d[key]
-    if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
-        raise WireFormatError(f"{where}.{key} must be {typ.__name__}, got {type(v).__name__}")
-    return v
-
-
-def _need_map(v: Any, where: str) -> dict[str, Any]:
-    if not isinstance(v, dict):
-        raise WireFormatError(f"{where} must be a map, got {type(v).__name__}")
-    return v
-
-
-def _float(v: Any, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise WireFormatError(f"{where} must be a number, got {type(v).__name__}")
-    f = float(v)
-    if not math.isfinite(f):
-        raise WireFormatError(f"{where} is not finite")
-    return f
-
-
-def _number(v: Any, where: str) -> int | float:
-    """A finite number, keeping integers integers."""
-    if isinstance(v, int) and not isinstance(v, bool):
-        return v
-    return _float(v, where)
-
-
-def _int(v: Any, where: str, lo: int = 0, hi: int = 2**63 - 1) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise WireFormatError(f"{where} must be an integer in [{lo}, {hi}], got {v!r}")
-    return int(v)
-
-
-def _str(v: Any, where: str) -> str:
-    if not isinstance(v, str) or not 0 < len(v) <= MAX_STR:
-        raise WireFormatError(f"{where} must be a non-empty string of at most {MAX_STR} chars")
-    return v
-
-
-def _chunk(v: Any, where: str) -> str:
-    if not isinstance(v, str) or not _CHUNK.match(v):
-        raise WireFormatError(f"{where} must be a key chunk (letters, digits, '_.-'), got {v!r}")
-    return v
-
-
-def _pose(v: Any, where: str) -> Rigid2D:
-    if not isinstance(v, list) or len(v) != 3:
-        raise WireFormatError(f"{where} must be [x, y, yaw]")
-    return Rigid2D(*(_float(x, f"{where}[{i}]") for i, x in enumerate(v)))
-
-
-def _scalar(v: Any, where: str) -> Any:
-    if v is None or isinstance(v, bool | int):
-        return v
-    if isinstance(v, float):
-        return _float(v, where)
-    if isinstance(v, str):
-        if len(v) > 4096:
-            raise WireFormatError(f"{where} is a string over 4096 chars")
-        return v
-    raise WireFormatError(f"{where} must be a scalar, got {type(v).__name__}")
-
-
-def _records(v: Any, where: str, numeric: tuple[str, ...], text: tuple[str, ...],
-             limit: int = MAX_ITEMS) -> list[dict[str, Any]]:
-    """A list of maps with required numeric / string fields; extras must be scalars."""
-    if not isinstance(v, list) or len(v) > limit:
-        raise WireFormatError(f"{where} must be a list of at most {limit} entries")
-    out = []
-    for i, rec in enumerate(v):
-        w = f"{where}[{i}]"
-        _need_map(rec, w)
-        for k in numeric:
-            if k not in rec:
-                raise WireFormatError(f"{w} lacks field {k!r}")
-        for k in text:
-            _str(rec.get(k), f"{w}.{k}")
-        clean = {}
-        for k, x in rec.items():
-            clean[k] = _number(x, f"{w}.{k}") if k in numeric else _scalar(x, f"{w}.{k}")
-        out.append(clean)
-    return out
 
 
 # -- encode / decode ----------------------------------------------------------
@@ -403,22 +282,22 @@ def decode_map(data: bytes) -> MapMessage:
         On anything that does not follow schema 1 exactly.
     """
     m = _unpack(data, MAX_MAP_BYTES, "map")
-    rows = _int(m.get("rows"), "rows", 0, MAX_CELLS)
-    cols = _int(m.get("cols"), "cols", 0, MAX_CELLS)
+    rows = as_int(m.get("rows"), "rows", 0, MAX_CELLS)
+    cols = as_int(m.get("cols"), "cols", 0, MAX_CELLS)
     if rows * cols > MAX_CELLS:
         raise WireFormatError(f"map of {rows}x{cols} cells exceeds the limit of {MAX_CELLS}")
     lo = _decode_cells(m.get("cells"), rows, cols)
-    pose = None if m.get("pose") is None else _pose(m["pose"], "pose")
+    pose = None if m.get("pose") is None else as_pose(m["pose"], "pose")
     try:
-        grid = OccupancyGrid(lo, _float(m.get("resolution"), "resolution"),
-                             _pose(m.get("origin"), "origin"),
-                             occupied_thresh=_float(m.get("occupied_thresh"), "occupied_thresh"),
-                             free_thresh=_float(m.get("free_thresh"), "free_thresh"))
+        grid = OccupancyGrid(lo, as_float(m.get("resolution"), "resolution"),
+                             as_pose(m.get("origin"), "origin"),
+                             occupied_thresh=as_float(m.get("occupied_thresh"), "occupied_thresh"),
+                             free_thresh=as_float(m.get("free_thresh"), "free_thresh"))
     except MapFormatError as exc:
         raise WireFormatError(f"invalid grid: {exc}") from None
-    return MapMessage(fleet=_chunk(m.get("fleet"), "fleet"), robot=_chunk(m.get("robot"), "robot"),
-                      version=_int(m.get("version"), "version"), grid=grid,
-                      stamp=_float(m.get("stamp"), "stamp"), pose=pose)
+    return MapMessage(fleet=as_chunk(m.get("fleet"), "fleet"), robot=as_chunk(m.get("robot"), "robot"),
+                      version=as_int(m.get("version"), "version"), grid=grid,
+                      stamp=as_float(m.get("stamp"), "stamp"), pose=pose)
 
 
 _HYP_NUM = ("x", "y", "yaw", "score")
@@ -439,10 +318,10 @@ def _text(v: Any, where: str) -> str:
 
 #: Optional fields of hypotheses and rejected entries (``Engine.summary``), typed
 #: when present; trees without them (older mergers) still decode.
-_HYP_OPT = {"threshold": _float, "merger": _opt_str,
-            "size": lambda v, w: _int(v, w, 1, MAX_ITEMS)}
-_REJ_OPT = {"threshold": _float, "merger": _opt_str, "kind": _opt_str, "reason": _text,
-            "iteration": lambda v, w: _int(v, w), "id": _opt_str}
+_HYP_OPT = {"threshold": as_float, "merger": _opt_str,
+            "size": lambda v, w: as_int(v, w, 1, MAX_ITEMS)}
+_REJ_OPT = {"threshold": as_float, "merger": _opt_str, "kind": _opt_str, "reason": _text,
+            "iteration": lambda v, w: as_int(v, w), "id": _opt_str}
 
 
 def _typed(recs: list[dict[str, Any]], where: str, spec: dict[str, Any]) -> list[dict[str, Any]]:
@@ -516,38 +395,38 @@ def decode_tree(data: bytes) -> TreeMessage:
         On anything that does not follow schema 1 exactly.
     """
     m = _unpack(data, MAX_TREE_BYTES, "tree")
-    mv = _need_map(m.get("map_versions"), "map_versions")
-    maps = _need_map(m.get("maps"), "maps")
+    mv = need_map(m.get("map_versions"), "map_versions")
+    maps = need_map(m.get("maps"), "maps")
     if len(maps) > MAX_ITEMS or len(mv) > MAX_ITEMS:
         raise WireFormatError("too many maps")
     for k, p in maps.items():
-        _need_map(p, f"maps[{k!r}]")
-        _str(p.get("root"), f"maps[{k!r}].root")
+        need_map(p, f"maps[{k!r}]")
+        as_str(p.get("root"), f"maps[{k!r}].root")
         for f in ("x", "y", "yaw"):
-            _float(p.get(f), f"maps[{k!r}].{f}")
+            as_float(p.get(f), f"maps[{k!r}].{f}")
     roots = m.get("roots")
     if not isinstance(roots, list) or len(roots) > MAX_ITEMS:
         raise WireFormatError("roots must be a list")
     alive = m.get("alive", [])
     if not isinstance(alive, list) or len(alive) > MAX_ITEMS:
         raise WireFormatError("alive must be a list")
-    params = _need_map(m.get("params", {}), "params")
-    stats = _need_map(m.get("stats", {}), "stats")
+    params = need_map(m.get("params", {}), "params")
+    stats = need_map(m.get("stats", {}), "stats")
     return TreeMessage(
-        fleet=_chunk(m.get("fleet"), "fleet"), merger_id=_chunk(m.get("merger_id"), "merger_id"),
-        epoch=_int(m.get("epoch"), "epoch"), version=_int(m.get("version"), "version"),
-        stamp=_float(m.get("stamp"), "stamp"),
-        map_versions={_chunk(k, "map_versions key"): _int(v, f"map_versions[{k!r}]")
+        fleet=as_chunk(m.get("fleet"), "fleet"), merger_id=as_chunk(m.get("merger_id"), "merger_id"),
+        epoch=as_int(m.get("epoch"), "epoch"), version=as_int(m.get("version"), "version"),
+        stamp=as_float(m.get("stamp"), "stamp"),
+        map_versions={as_chunk(k, "map_versions key"): as_int(v, f"map_versions[{k!r}]")
                       for k, v in mv.items()},
-        hypotheses=_typed(_records(m.get("hypotheses"), "hypotheses", _HYP_NUM,
+        hypotheses=_typed(records(m.get("hypotheses"), "hypotheses", _HYP_NUM,
                                    ("id", "left", "right")), "hypotheses", _HYP_OPT),
-        roots=[_str(r, "roots[]") for r in roots],
-        rejected=_typed(_records(m.get("rejected"), "rejected", _HYP_NUM, ("left", "right")),
+        roots=[as_str(r, "roots[]") for r in roots],
+        rejected=_typed(records(m.get("rejected"), "rejected", _HYP_NUM, ("left", "right")),
                         "rejected", _REJ_OPT),
-        maps=maps, largest=_int(m.get("largest"), "largest"),
-        history=_records(m.get("history", []), "history", ("attempts",), ("left", "right")),
-        params={str(k): _scalar(v, f"params.{k}") for k, v in params.items()},
-        alive=[_chunk(a, "alive[]") for a in alive],
-        events=_records(m.get("events", []), "events", (), (), limit=MAX_EVENTS),
-        stats={str(k): _scalar(v, f"stats.{k}") for k, v in stats.items()},
+        maps=maps, largest=as_int(m.get("largest"), "largest"),
+        history=records(m.get("history", []), "history", ("attempts",), ("left", "right")),
+        params={str(k): as_scalar(v, f"params.{k}") for k, v in params.items()},
+        alive=[as_chunk(a, "alive[]") for a in alive],
+        events=records(m.get("events", []), "events", (), (), limit=MAX_EVENTS),
+        stats={str(k): as_scalar(v, f"stats.{k}") for k, v in stats.items()},
     )

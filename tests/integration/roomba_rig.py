@@ -15,7 +15,8 @@ from typing import Any
 
 from remmerg.node.session import Mailbox, ZenohOptions, open_session
 
-from remmerg.codec.wire import decode_map, map_key
+from remmerg.codec.keys import map_key
+from remmerg.codec.wire import decode_map
 from remmerg.maps.grid import OCCUPIED
 
 from .conftest import Proc, free_port, remmerg

@@ -19,14 +19,8 @@ import numpy as np
 import pytest
 from remmerg.node.session import Mailbox, ZenohOptions, open_session, query_latest
 
-from remmerg.codec.wire import (
-    alive_key,
-    decode_map,
-    decode_tree,
-    encode_map,
-    map_key,
-    tree_key,
-)
+from remmerg.codec.keys import alive_key, map_key, tree_key
+from remmerg.codec.wire import decode_map, decode_tree, encode_map
 from remmerg.maps.grid import UNKNOWN
 from remmerg.maps.render import render_roots
 

@@ -16,7 +16,8 @@ import time
 
 from remmerg.node.session import Mailbox, add_zenoh_args, open_session, zenoh_config
 
-from remmerg.codec.wire import decode_tree, tree_key
+from remmerg.codec.keys import tree_key
+from remmerg.codec.wire import decode_tree
 from remmerg.errors import WireFormatError
 
 

@@ -53,7 +53,7 @@ class Probe:
     def __init__(self, session: Any, fleet: str, warmup_until: float) -> None:
         from remmerg.node.session import Mailbox
 
-        from remmerg.codec.wire import map_key, tree_key
+        from remmerg.codec.keys import map_key, tree_key
 
         self.box = Mailbox(limit=100_000)
         self.warmup_until = warmup_until
