@@ -101,3 +101,26 @@ def test_console_entry_runs_eval(tmp_map) -> None:
                           "--x", "0", "--y", "0", "--yaw", "0"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("damage", ["truncated", "crc"])
+def test_corrupt_png_one_stderr_line(tmp_path: Path, tmp_map, damage: str) -> None:
+    """OpenCV's and libpng's own messages never reach the user: one line, exit 2."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.random.default_rng(0).integers(0, 255, (120, 160), np.uint8))
+    data = bytearray(buf.tobytes())
+    if damage == "truncated":
+        data = data[: len(data) // 2]
+    else:
+        data[60:64] = b"\x00\x10\x00\x00"  # inside the image data: the chunk's CRC fails
+    (tmp_path / "bad.png").write_bytes(bytes(data))
+    (tmp_path / "bad.yaml").write_text("image: bad.png\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    a = str(tmp_map(_room()))
+    out = subprocess.run([sys.executable, "-m", "remmerg.tools.cli", "eval", a,
+                          str(tmp_path / "bad.yaml"), "--x", "0", "--y", "0", "--yaw", "0"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and out.stdout == ""
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, out.stderr
+    assert lines[0].startswith("remmerg eval: error: ") and "bad.yaml" in lines[0]

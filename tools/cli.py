@@ -7,6 +7,7 @@ Each subcommand lives in its own module and is imported only when it runs, so
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 #: name -> (module, one-line summary). Modules are imported lazily.
@@ -39,8 +40,21 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def silence_opencv() -> None:
+    """Keep OpenCV's own log lines off stderr, in this process and its children.
+
+    The contract gives an error one line on stderr; OpenCV would add its
+    ``[ WARN:...]`` lines (a damaged image, a camera that cannot open).
+    """
+    os.environ["OPENCV_LOG_LEVEL"] = "SILENT"  # read when cv2 is first imported
+    cv2 = sys.modules.get("cv2")
+    if cv2 is not None:  # already imported (by the remmerg package, or a caller)
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
+    silence_opencv()
     if not args or args[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0

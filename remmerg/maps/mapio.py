@@ -43,6 +43,7 @@ from .grid import (
     OccupancyGrid,
     logit_clamped,
 )
+from .images import read_image
 from .pnm import read_pnm, write_pgm
 from .transform import Rigid2D
 
@@ -62,7 +63,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MODES = ("trinary", "scale", "raw")
-_PNM_SUFFIXES = {".pgm", ".pnm", ".ppm"}
 #: Probabilities are clamped to [_P_EPS, 1 - _P_EPS] before taking log-odds; small
 #: enough that writing the clamped value back rounds to the extreme grey level.
 _P_EPS = 1e-6
@@ -216,34 +216,7 @@ def _resolve_image(path: Path, doc: dict[str, Any], override: str | Path | None)
 
 
 
-# -- images -----------------------------------------------------------------------
-def _read_image(img_path: Path, yaml_path: Path) -> tuple[NDArray[Any], int]:
-    """(pixels (rows, cols[, channels]) top row first, maxval)."""
-    if img_path.suffix.lower() in _PNM_SUFFIXES:
-        try:
-            data = img_path.read_bytes()
-        except OSError as exc:
-            raise MapFormatError(f"cannot read image {img_path}: {exc.strerror}", yaml_path) from None
-        try:
-            return read_pnm(data)
-        except ValueError as exc:
-            raise MapFormatError(f"image {img_path}: {exc}", yaml_path) from None
-    arr = cv2.imread(str(img_path), cv2.IMREAD_UNCHANGED)
-    if arr is None:
-        raise MapFormatError(f"cannot decode image {img_path}", yaml_path)
-    if arr.dtype == np.uint8:
-        maxval = 255
-    elif arr.dtype == np.uint16:
-        maxval = 65535
-    else:
-        raise MapFormatError(f"image {img_path}: unsupported pixel type {arr.dtype}", yaml_path)
-    if arr.ndim == 3 and arr.shape[2] not in (1, 2, 3, 4):
-        raise MapFormatError(f"image {img_path}: unsupported {arr.shape[2]} channels", yaml_path)
-    if arr.ndim == 3 and arr.shape[2] == 1:
-        arr = arr[:, :, 0]
-    return arr, maxval
-
-
+# -- pixels -----------------------------------------------------------------------
 def _shade_alpha(pix: NDArray[Any], maxval: int, with_alpha: bool) -> tuple[NDArray[np.float64], NDArray[np.bool_] | None]:
     """(shade in [0, 1] as Nav2 computes it, opaque mask or None without alpha)."""
     p = pix.astype(np.float64)
@@ -345,7 +318,7 @@ def read_map(yaml_path: str | Path, *, image: str | Path | None = None,
     """
     path = Path(yaml_path)
     meta = read_map_meta(path, image=image)
-    pix, maxval = _read_image(meta.image, path)
+    pix, maxval = read_image(meta.image, path)
     if pix.shape[0] == 0 or pix.shape[1] == 0:
         raise MapFormatError(f"image {meta.image} has no cells ({pix.shape[1]} x {pix.shape[0]})", path)
     lo, states = _decode(pix, maxval, meta)
