@@ -215,7 +215,8 @@ def rejected_rows(rejected: list[Any], limit: int = 200) -> list[dict[str, Any]]
     out = []
     for r in [r for r in rejected if isinstance(r, Mapping)][-limit:][::-1]:
         row = dict(r)
-        row["note"] = short_reason(r.get("reason"))
+        # its own row across the panel (app.js): room for two lines of reason
+        row["note"] = short_reason(r.get("reason"), width=160)
         score = r.get("score")
         row["no_overlap"] = isinstance(score, int | float) and score <= 0.0
         out.append(row)

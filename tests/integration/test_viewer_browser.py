@@ -44,12 +44,20 @@ def _fleet():
     return maps, tree, poses
 
 
+#: A rejected entry of score 1.000 (refused by a guard, later deleted): its reason is
+#: what a person opens the panel for, and must be on the page in full.
+REFUSED = {"left": "r2", "right": "r3", "x": 0.25, "y": 2.0, "yaw": -1.2, "score": 1.0,
+           "threshold": 0.95, "kind": "deleted",
+           "reason": "ambiguous: best distinct rival 0.990 within 0.05 of 1.000 (half-turn about "
+                     "the overlap)"}
+
+
 def _tree_v2(tree: dict) -> dict:
     """A new version: one more rejected pair, a new merge-log event."""
     rej = {"left": "r1", "right": "r4", "x": 1.5, "y": -0.5, "yaw": 0.4, "score": 0.52,
            "kind": "proposal", "reason": "best candidate 0.520 < threshold 0.950"}
     hyps = [{**h, "merger": "features"} for h in tree["hypotheses"]]
-    return {**tree, "version": 2, "rejected": [rej], "hypotheses": hyps,
+    return {**tree, "version": 2, "rejected": [REFUSED, rej], "hypotheses": hyps,
             "events": [{"kind": "rejected", "left": "r1", "right": "r4", "score": 0.52}]}
 
 
@@ -294,10 +302,14 @@ def test_viewer_page_follows_the_fleet(tmp_path):
         assert ">0.520 &lt; 0.950</td>" in dom and 'class="merger"' in dom and ">features<" in dom
         assert int(re.search(r'data-updates="(\d+)"', dom).group(1)) >= 2
         _assert_pictures(viewer, st, _expected_pictures({"r1", "r2", "r3", "r4"}, _tree_v2(tree)))
-        assert [(r["left"], r["right"]) for r in st["rejected"]] == [("r1", "r4")]
+        assert [(r["left"], r["right"]) for r in st["rejected"]] == [("r1", "r4"), ("r2", "r3")]
         shot = tmp_path / "viewer.png"
         dom = _chromium(viewer.url)
         assert 'data-version="2"' in dom and 'data-rejected="r1|r4"' in dom
+        # the reason of each entry in full, on a row of its own across the panel
+        why = re.findall(r'<tr class="why[^"]*" title="[^"]*"><td colspan="4">([^<]*)</td>', dom)
+        assert why == ["0.520 &lt; 0.950",
+                       "ambiguous: rival 0.990 within 0.05 of 1.000 (half-turn about the overlap)"], why
         assert all(f'data-root="{r}" data-complete="true"' in dom for r in tree["roots"])
         for h in tree["hypotheses"]:
             assert f'data-node="{h["id"]}"' in dom

@@ -130,12 +130,21 @@ function renderRejected(st) {
   if (!st.rejected.length) { $("rejected").innerHTML = `<p class="empty">none</p>`; return; }
   // score 0: EvaLIM found too few common known cells under that transform (young or
   // far-apart maps): kept, since the engine keeps it, but dimmed and explained
-  const note = (r) => r.no_overlap ? "no overlap under this transform" : (r.note || "");
+  const why = (r) => r.no_overlap ? "no overlap under this transform"
+    : (r.note || r.reason || (r.kind ? `${r.kind}, no reason given` : "no reason given"));
+  // red only when the score itself failed; a high score was refused for a reason (a
+  // rival, a thin or degenerate overlap, a later deletion), which the row below says
+  const failed = (r) => typeof r.threshold === "number" ? r.score < r.threshold : r.score < 0.95;
   const zero = st.n_rejected_no_overlap ? `<p class="empty">${esc(st.n_rejected_no_overlap)} of score 0 (no overlap), dimmed</p>` : "";
-  $("rejected").innerHTML = zero + `<table class="rej"><tr><th>left</th><th>right</th><th>transform</th><th>score</th><th>why</th></tr>` +
-    st.rejected.map((r) => `<tr data-rejected="${esc(r.left)}|${esc(r.right)}"${r.no_overlap ? ' class="zero"' : ""}><td class="id">${esc(r.left)}</td><td class="id">${esc(r.right)}</td>` +
-      `<td class="mono">${tf(r)}</td><td class="score">${num(r.score, 3)}</td>` +
-      `<td class="why" title="${esc((r.kind ? r.kind + ": " : "") + (r.reason || ""))}">${esc(note(r))}</td></tr>`).join("") + `</table>`;
+  // each entry takes two rows: its numbers, then its reason across the panel's whole
+  // width, so the reason stays readable however narrow the side column is
+  $("rejected").innerHTML = zero + `<table class="rej"><tr><th>left</th><th>right</th><th>transform</th><th>score</th></tr>` +
+    st.rejected.map((r) => {
+      const cls = r.no_overlap ? ' class="zero"' : "";
+      return `<tr data-rejected="${esc(r.left)}|${esc(r.right)}"${cls}><td class="id">${esc(r.left)}</td><td class="id">${esc(r.right)}</td>` +
+        `<td class="mono">${tf(r)}</td><td class="score${failed(r) ? "" : " high"}">${num(r.score, 3)}</td></tr>` +
+        `<tr class="why${r.no_overlap ? " zero" : ""}" title="${esc((r.kind ? r.kind + ": " : "") + (r.reason || ""))}"><td colspan="4">${esc(why(r))}</td></tr>`;
+    }).join("") + `</table>`;
 }
 
 function eventText(e) {
