@@ -4,7 +4,9 @@ Each INPUT is a map YAML (a robot's final map; robot id = the YAML stem) or a
 directory of one robot's maps over time (its YAML files in name order are the
 stages; robot id = the directory name). Stage k of every robot is fed together
 (a robot with fewer stages keeps its last one), then ``--steps`` engine
-iterations run. Prints the hypothesis tree (CLI_CONTRACT), optionally writes
+iterations run. An INPUT may also be a ROS bag (rosbag2 directory, ``.mcap``,
+``.db3``, ROS 1 ``.bag``): each OccupancyGrid topic is one robot, its messages in
+time order its stages (``remmerg.rosbag``). Prints the hypothesis tree (CLI_CONTRACT), optionally writes
 every root's global map and the merge log.
 """
 
@@ -47,10 +49,19 @@ def default_merger() -> str:
 
 @dataclass(frozen=True)
 class RobotInput:
-    """One robot: its id and its stages (YAML paths, oldest first)."""
+    """One robot: its id and its stages (YAML paths, oldest first).
+
+    A robot from a bag has its stages already read: ``grids`` (then ``stages`` holds the
+    bag's path once per stage, for messages naming the input).
+    """
 
     robot: str
     stages: tuple[Path, ...]
+    grids: tuple[OccupancyGrid, ...] | None = None
+
+    def stage(self, k: int) -> OccupancyGrid:
+        """Stage ``k``'s map (read from its file, or from the bag)."""
+        return self.grids[k] if self.grids is not None else read_map(self.stages[k])
 
 
 @dataclass(frozen=True)
@@ -74,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
             "Builds a hypothesis tree: every merge is a hypothesis <A, B, T>, re-checked\n"
             "as the maps grow; one that stops holding is deleted and remembered as\n"
             "rejected, and no robot's data is lost. INPUT is a map YAML (a robot's final\n"
-            "map) or a directory of one robot's maps over time (YAMLs in name order)."),
+            "map), a directory of one robot's maps over time (YAMLs in name order), or a\n"
+            "ROS bag whose OccupancyGrid topics are robots (/robot1/map -> robot1)."),
         epilog=(
             "example: remmerg merge fleet/r0 fleet/r1 fleet/r2 --out global --json\n"
             'JSON: {"hypotheses": [{"id","left","right","x","y","yaw","score"}, ...],\n'
@@ -84,7 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("inputs", nargs="+", type=Path, metavar="INPUT",
-                   help="a map YAML, or a directory of one robot's stage YAMLs")
+                   help="a map YAML, a directory of one robot's stage YAMLs, or a ROS bag "
+                        "(rosbag2 directory, .mcap, .db3, ROS 1 .bag): each OccupancyGrid "
+                        "topic is one robot, its messages its stages")
+    p.add_argument("--topics", default=None, metavar="REGEX",
+                   help="bags: keep the OccupancyGrid topics matching REGEX only")
     p.add_argument("--steps", type=int, default=10, metavar="N",
                    help="merging iterations after each stage (default 10)")
     p.add_argument("--hset", type=int, default=DEFAULT_HSET, metavar="N",
@@ -144,6 +160,16 @@ def robot_input(path: Path) -> RobotInput:
     return RobotInput(map_id(path), (path,))
 
 
+def robot_inputs(path: Path, *, topics: str | None = None) -> list[RobotInput]:
+    """The robots an INPUT stands for: one, or every OccupancyGrid topic of a ROS bag."""
+    from remmerg.rosbag import is_bag, read_bag
+
+    if not is_bag(path):
+        return [robot_input(path)]
+    return [RobotInput(b.robot, (path,) * len(b.stages), b.stages)
+            for b in read_bag(path, topics=topics)]
+
+
 def _check(ok: bool, msg: str) -> None:
     if not ok:
         raise UsageError(msg)
@@ -165,9 +191,10 @@ def parse_config(argv: list[str] | None) -> MergeConfig:
     _check(merger in available_mergers(),
            f"unknown merger {merger!r}; available: {', '.join(available_mergers())}")
     check_out_dir(a.out)  # before the merging, not after it
-    robots = tuple(robot_input(p) for p in a.inputs)
+    given = [(r, p) for p in a.inputs for r in robot_inputs(p, topics=a.topics)]
+    robots = tuple(r for r, _ in given)
     seen: dict[str, Path] = {}
-    for r, p in zip(robots, a.inputs, strict=True):
+    for r, p in given:
         _check(r.robot not in seen, f"{p}: robot id {r.robot!r} also given by {seen.get(r.robot)}")
         _check(not r.robot.startswith("h-"), f"{p}: map ids may not start with 'h-'")
         seen[r.robot] = p
@@ -188,7 +215,7 @@ def final_maps(robots: tuple[RobotInput, ...], *, quiet: bool = False) -> dict[s
     out: dict[str, OccupancyGrid] = {}
     for r in robots:
         path = r.stages[-1]
-        out[r.robot] = read_map(path)
+        out[r.robot] = r.stage(len(r.stages) - 1)
         if out[r.robot].known_count() == 0 and not quiet:
             which = f" (the last stage of {r.robot})" if len(r.stages) > 1 else ""
             print(f"{PROG}: warning: {path}: map has no known (occupied or free) cell{which}; "
@@ -209,7 +236,7 @@ def run(config: MergeConfig, engine: Engine | None = None) -> Engine:
             if k < len(r.stages):
                 # An early stage may be empty (a robot that just started): allowed.
                 final = k == len(r.stages) - 1
-                eng.update_map(r.robot, last[r.robot] if final else read_map(r.stages[k]), k)
+                eng.update_map(r.robot, last[r.robot] if final else r.stage(k), k)
         for _ in range(config.steps):
             next(ticks, None)
             for ev in eng.iterate():
