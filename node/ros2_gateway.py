@@ -272,7 +272,10 @@ def run(cfg: GatewayConfig, *, stop: threading.Event | None = None) -> int:
     gw = Ros2Gateway(fleet, layout)
     ros_box, fleet_box = Mailbox(), Mailbox()
     try:
-        with open_session(zenoh_config(cfg.zenoh)) as session:
+        conf = zenoh_config(cfg.zenoh)
+        # the advanced publishers' cache (latching) orders samples by timestamp
+        conf.insert_json5("timestamping/enabled", "true")
+        with open_session(conf) as session:
             _serve(session, gw, layout, cfg, ros_box, fleet_box, stop)
     finally:
         _write_status(cfg.status, gw)
