@@ -61,6 +61,7 @@ class RobotNodeConfig:
     robot: str | None = None
     source: str = "replay"
     replay: list[Path] = field(default_factory=list)
+    topic: str | None = None
     interval: float = 2.0
     world: str = "generated"
     index: int = 0
@@ -89,7 +90,7 @@ def make_source(cfg: RobotNodeConfig) -> MapSource:
     if cfg.source == "replay":
         if not cfg.replay:
             raise NodeUsageError("--source replay needs --replay MAP.yaml or a stage directory")
-        return ReplaySource(cfg.replay, interval=cfg.interval)
+        return ReplaySource(cfg.replay, interval=cfg.interval, topic=cfg.topic)
     if cfg.source == "sim":
         return SimSource(cfg.world, index=cfg.index, count=cfg.count, fleet_seed=cfg.fleet_seed,
                          speed=cfg.speed, sensor=cfg.sensor, spread=cfg.spread)
@@ -266,7 +267,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--source", choices=("replay", "sim", "roomba"), default=None,
                    help="map source (default: replay if --replay is given, else sim)")
     p.add_argument("--replay", action="append", type=Path, default=[], metavar="PATH",
-                   help="map YAML (one stage) or directory of stages; repeatable, in order")
+                   help="map YAML (one stage) or directory of stages; repeatable, in order; "
+                        "or a ROS bag (one robot's OccupancyGrid topic, see --topic)")
+    p.add_argument("--topic", default=None, metavar="REGEX",
+                   help="replaying a ROS bag: its OccupancyGrid topic to replay (default: the only one)")
     p.add_argument("--interval", type=float, default=2.0, help="seconds between replayed stages")
     p.add_argument("--world", default="generated",
                    help="simulated world: map YAML or generated[:SEED] (default: generated)")
@@ -323,7 +327,7 @@ def config_from_args(a: argparse.Namespace) -> RobotNodeConfig:
     _check_numbers(a)
     return RobotNodeConfig(
         zenoh=zenoh_options(a), robot=a.robot, source=a.source or ("replay" if a.replay else "sim"),
-        replay=a.replay, interval=a.interval, world=a.world, index=a.index, count=a.count,
+        replay=a.replay, topic=a.topic, interval=a.interval, world=a.world, index=a.index, count=a.count,
         fleet_seed=a.fleet_seed, speed=a.speed, sensor=a.sensor, spread=a.spread, serial=a.serial,
         robot_config=a.robot_config, camera=a.camera, glyphs=a.glyphs, camera_fps=a.camera_fps,
         ceiling_height=a.ceiling_height, rate=a.rate, state_dir=a.state_dir, status=a.status, duration=a.duration,

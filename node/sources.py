@@ -83,15 +83,24 @@ class ReplaySource(MapSource):
     start with one clear line, not in the middle of a run.
     """
 
-    def __init__(self, paths: list[Path], *, interval: float = 2.0) -> None:
+    def __init__(self, paths: list[Path], *, interval: float = 2.0,
+                 topic: str | None = None) -> None:
         from remmerg.maps.mapio import read_map
+        from remmerg.rosbag import is_bag
 
+        first = Path(paths[0]) if paths else None
+        if first is not None and is_bag(first):
+            self.name_hint, self._grids = _bag_stages(paths, topic)
+            self._init(interval)
+            return
         stages = replay_stages(paths)
         if not stages:
             raise MapFormatError("no map to replay")
         self._grids = [read_map(p) for p in stages]
-        first = Path(paths[0])
-        self.name_hint = first.name if first.is_dir() else first.stem
+        self.name_hint = first.name if first.is_dir() else first.stem  # type: ignore[union-attr]
+        self._init(interval)
+
+    def _init(self, interval: float) -> None:
         self.interval = max(0.0, float(interval))
         self._t = 0.0
         self._k = -1
@@ -112,6 +121,21 @@ class ReplaySource(MapSource):
     @property
     def finished(self) -> bool:
         return self._k == len(self._grids) - 1
+
+
+def _bag_stages(paths: list[Path], topic: str | None) -> tuple[str, list[OccupancyGrid]]:
+    """One robot's maps from a ROS bag: the OccupancyGrid topic matching ``topic`` (a regex;
+    optional when the bag holds one), its messages in time order."""
+    from remmerg.rosbag import read_bag
+
+    if len(paths) != 1:
+        raise MapFormatError("replay a bag alone (one --replay BAG)", paths[0])
+    robots = read_bag(paths[0], topics=topic)
+    if len(robots) != 1:
+        raise MapFormatError(f"bag holds {len(robots)} OccupancyGrid topics "
+                             f"({', '.join(r.topic for r in robots[:4])}): pick one with --topic",
+                             paths[0])
+    return robots[0].robot, list(robots[0].stages)
 
 
 def load_world(spec: str) -> OccupancyGrid:

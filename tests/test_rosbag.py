@@ -22,6 +22,7 @@ from rosbags.typesys import Stores, get_typestore
 from test_cli_merge import grid_merger, staged_fleet  # noqa: F401 - fixture
 
 from remmerg import rosmsg
+from remmerg.errors import MapFormatError
 from remmerg.grid import OccupancyGrid
 from remmerg.mapio import read_map, write_map
 from remmerg.rosbag import read_bag
@@ -215,3 +216,47 @@ def test_write_map_of_a_bag_stage_is_a_valid_map(tmp_path):
     (robot,) = read_bag(write_rosbag1(tmp_path / "one.bag", {"x": [_grid(3)]}))
     back = read_map(write_map(robot.stages[0], tmp_path / "x.yaml"))
     assert np.array_equal(back.states(), _grid(3).states())
+
+
+def test_robot_replay_source_replays_one_topic_of_a_bag(tmp_path):
+    from remmerg.node.sources import ReplaySource
+
+    fleet = {"r": [_grid(0), _grid(1)], "s": [_grid(2)]}
+    bag = write_rosbag2(tmp_path / "b", fleet, StoragePlugin.SQLITE3)
+    with pytest.raises(MapFormatError, match="pick one with --topic"):
+        ReplaySource([bag])
+    src = ReplaySource([bag], interval=1.0, topic="^/r/")
+    assert src.name_hint == "r" and src.advance(0.0)
+    assert np.array_equal(src.grid.states(), _grid(0).states())
+    assert src.advance(1.0) and src.finished
+    assert np.array_equal(src.grid.states(), _grid(1).states())
+
+
+def test_gateway_logic_counts_hostile_messages_and_keeps_its_state():
+    from remmerg.node.ros2_gateway import Ros2Gateway
+    from remmerg.node.ros2_keys import make_layout
+
+    from remmerg.codec.wire import decode_map, encode_tree
+
+    lay = make_layout("bridge", prefix="p")
+    gw = Ros2Gateway("f", lay)
+    good = rosmsg.encode_occupancy_grid(_grid(0))
+    robot, msg = gw.on_ros_map("p/robot1/map", good)
+    assert robot == "robot1" and decode_map(msg).robot == "robot1"
+    assert gw.on_ros_map("p/robot1/map", good) is None  # the same map again: not re-sent
+    assert gw.on_ros_map("p/remmerg/map", good) is None  # our own output is not a robot
+    assert gw.on_ros_map("q/robot1/map", good) is None   # outside the prefix
+    for bad in (b"junk", good[:40], rosmsg.encode_tf([])):
+        assert gw.on_ros_map("p/robot2/map", bad) is None
+    assert gw.malformed["malformed"] == 3 and set(gw.maps) == {"robot1"}
+    tree = encode_tree(fleet="f", merger_id="m", epoch=1, version=3, stamp=0.0,
+                       map_versions={"robot1": 1},
+                       summary={"hypotheses": [], "roots": ["robot1"], "rejected": [],
+                                "maps": {"robot1": {"root": "robot1", "x": 0.0, "y": 0.0,
+                                                    "yaw": 0.0}}, "largest": 1})
+    gw.on_tree("t", tree)
+    out = gw.outputs(5.0)
+    assert out is not None and out.root == "robot1"
+    assert [(t.parent, t.child) for t in out.transforms] == [("map", "robot1/map")]
+    assert np.array_equal(rosmsg.decode_occupancy_grid(out.map_cdr)[0].states(), _grid(0).states())
+    assert gw.outputs(6.0) is None  # nothing changed
