@@ -258,5 +258,8 @@ def test_gateway_logic_counts_hostile_messages_and_keeps_its_state():
     out = gw.outputs(5.0)
     assert out is not None and out.root == "robot1"
     assert [(t.parent, t.child) for t in out.transforms] == [("map", "robot1/map")]
-    assert np.array_equal(rosmsg.decode_occupancy_grid(out.map_cdr)[0].states(), _grid(0).states())
+    from remmerg.render import render_global
+
+    want = render_global({"robot1": _grid(0)}, {"robot1": Rigid2D()})  # axis-aligned canvas
+    assert np.array_equal(rosmsg.decode_occupancy_grid(out.map_cdr)[0].states(), want.states())
     assert gw.outputs(6.0) is None  # nothing changed
