@@ -35,20 +35,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from remmerg.codec.wire import (
-    alive_key,
-    check_chunk,
-    decode_map,
-    decode_tree,
-    encode_map,
-    map_key,
-    robot_of_key,
-    tree_key,
-)
+from remmerg.codec.keys import alive_key, check_chunk, map_key, robot_of_key, tree_key
+from remmerg.codec.wire import decode_map, decode_tree, encode_map
 from remmerg.errors import RemmergError
-from remmerg.grid import OccupancyGrid
-from remmerg.render import render_global
-from remmerg.rosmsg import (
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.render import render_global
+from remmerg.maps.rosmsg import (
     OCCUPANCY_GRID,
     TF_MESSAGE,
     RosMessageError,
@@ -59,7 +51,7 @@ from remmerg.rosmsg import (
     topic_map_id,
     type_hash,
 )
-from remmerg.transform import Rigid2D
+from remmerg.maps.transform import Rigid2D
 
 from .common import NodeUsageError, run_cli, setup_logging, stop_on_signals
 from .persist import VersionCounter, atomic_write

@@ -17,7 +17,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from remmerg.rosmsg import OCCUPANCY_GRID, dds_type_name, type_hash
+from remmerg.maps.rosmsg import OCCUPANCY_GRID, dds_type_name, type_hash
 
 __all__ = ["Layout", "make_layout", "attachment", "parse_attachment", "NODE_NAME",
            "QOS_LATCHED", "QOS_TF"]

@@ -86,7 +86,7 @@ class ReplaySource(MapSource):
     def __init__(self, paths: list[Path], *, interval: float = 2.0,
                  topic: str | None = None) -> None:
         from remmerg.maps.mapio import read_map
-        from remmerg.rosbag import is_bag
+        from remmerg.maps.rosbag import is_bag
 
         first = Path(paths[0]) if paths else None
         if first is not None and is_bag(first):
@@ -126,7 +126,7 @@ class ReplaySource(MapSource):
 def _bag_stages(paths: list[Path], topic: str | None) -> tuple[str, list[OccupancyGrid]]:
     """One robot's maps from a ROS bag: the OccupancyGrid topic matching ``topic`` (a regex;
     optional when the bag holds one), its messages in time order."""
-    from remmerg.rosbag import read_bag
+    from remmerg.maps.rosbag import read_bag
 
     if len(paths) != 1:
         raise MapFormatError("replay a bag alone (one --replay BAG)", paths[0])

@@ -21,12 +21,12 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from test_cli_merge import grid_merger, staged_fleet  # noqa: F401 - fixture
 
-from remmerg import rosmsg
 from remmerg.errors import MapFormatError
-from remmerg.grid import OccupancyGrid
-from remmerg.mapio import read_map, write_map
-from remmerg.rosbag import read_bag
-from remmerg.transform import Rigid2D
+from remmerg.maps import rosmsg
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.mapio import read_map, write_map
+from remmerg.maps.rosbag import read_bag
+from remmerg.maps.transform import Rigid2D
 
 ROS2 = get_typestore(Stores.ROS2_JAZZY)
 ROS1 = get_typestore(Stores.ROS1_NOETIC)
@@ -258,7 +258,7 @@ def test_gateway_logic_counts_hostile_messages_and_keeps_its_state():
     out = gw.outputs(5.0)
     assert out is not None and out.root == "robot1"
     assert [(t.parent, t.child) for t in out.transforms] == [("map", "robot1/map")]
-    from remmerg.render import render_global
+    from remmerg.maps.render import render_global
 
     want = render_global({"robot1": _grid(0)}, {"robot1": Rigid2D()})  # axis-aligned canvas
     assert np.array_equal(rosmsg.decode_occupancy_grid(out.map_cdr)[0].states(), want.states())

@@ -6,7 +6,7 @@ stages; robot id = the directory name). Stage k of every robot is fed together
 (a robot with fewer stages keeps its last one), then ``--steps`` engine
 iterations run. An INPUT may also be a ROS bag (rosbag2 directory, ``.mcap``,
 ``.db3``, ROS 1 ``.bag``): each OccupancyGrid topic is one robot, its messages in
-time order its stages (``remmerg.rosbag``). Prints the hypothesis tree (CLI_CONTRACT), optionally writes
+time order its stages (``remmerg.maps.rosbag``). Prints the hypothesis tree (CLI_CONTRACT), optionally writes
 every root's global map and the merge log.
 """
 
@@ -162,7 +162,7 @@ def robot_input(path: Path) -> RobotInput:
 
 def robot_inputs(path: Path, *, topics: str | None = None) -> list[RobotInput]:
     """The robots an INPUT stands for: one, or every OccupancyGrid topic of a ROS bag."""
-    from remmerg.rosbag import is_bag, read_bag
+    from remmerg.maps.rosbag import is_bag, read_bag
 
     if not is_bag(path):
         return [robot_input(path)]

@@ -2,8 +2,8 @@
 
 Reads rosbag2 (a directory with ``metadata.yaml``, sqlite3 or MCAP storage, or a
 lone ``.mcap`` / ``.db3`` file) and ROS 1 ``.bag`` files with ``rosbags`` (pure
-Python, message types built in, no ROS install). Like :mod:`remmerg.mapio` this
-only reads files; the conversion is :func:`remmerg.rosmsg.grid_from_message`.
+Python, message types built in, no ROS install). Like :mod:`remmerg.maps.mapio` this
+only reads files; the conversion is :func:`remmerg.maps.rosmsg.grid_from_message`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import MapFormatError
+from ..errors import MapFormatError
 from .grid import OccupancyGrid
 from .rosmsg import OCCUPANCY_GRID, RosMessageError, grid_from_message, topic_map_id
 

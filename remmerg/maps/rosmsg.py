@@ -8,7 +8,7 @@ bag paragraph of ``remmerg merge``):
 * cells 100 occupied ... -1 unknown; values in between are split by map_server's
   default thresholds: > 65 occupied, < 20 free, else unknown (so a message and the
   trinary map file a staged directory holds give the same grid);
-* row 0 of the message is the bottom row, as in :class:`remmerg.grid.OccupancyGrid`;
+* row 0 of the message is the bottom row, as in :class:`remmerg.maps.grid.OccupancyGrid`;
 * ``info.origin`` is the pose of cell (0, 0)'s corner; its yaw comes from the
   quaternion (a rotation out of the plane is refused).
 
@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import MapFormatError
+from ..errors import MapFormatError
 from .grid import OccupancyGrid
 from .transform import Rigid2D
 
