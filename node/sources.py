@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from remmerg.errors import MapFormatError
-from remmerg.grid import OccupancyGrid
-from remmerg.transform import Rigid2D
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.transform import Rigid2D
 
 log = logging.getLogger("remmerg.robot")
 
@@ -83,15 +83,24 @@ class ReplaySource(MapSource):
     start with one clear line, not in the middle of a run.
     """
 
-    def __init__(self, paths: list[Path], *, interval: float = 2.0) -> None:
-        from remmerg.mapio import read_map
+    def __init__(self, paths: list[Path], *, interval: float = 2.0,
+                 topic: str | None = None) -> None:
+        from remmerg.maps.mapio import read_map
+        from remmerg.maps.rosbag import is_bag
 
+        first = Path(paths[0]) if paths else None
+        if first is not None and is_bag(first):
+            self.name_hint, self._grids = _bag_stages(paths, topic)
+            self._init(interval)
+            return
         stages = replay_stages(paths)
         if not stages:
             raise MapFormatError("no map to replay")
         self._grids = [read_map(p) for p in stages]
-        first = Path(paths[0])
-        self.name_hint = first.name if first.is_dir() else first.stem
+        self.name_hint = first.name if first.is_dir() else first.stem  # type: ignore[union-attr]
+        self._init(interval)
+
+    def _init(self, interval: float) -> None:
         self.interval = max(0.0, float(interval))
         self._t = 0.0
         self._k = -1
@@ -114,22 +123,37 @@ class ReplaySource(MapSource):
         return self._k == len(self._grids) - 1
 
 
+def _bag_stages(paths: list[Path], topic: str | None) -> tuple[str, list[OccupancyGrid]]:
+    """One robot's maps from a ROS bag: the OccupancyGrid topic matching ``topic`` (a regex;
+    optional when the bag holds one), its messages in time order."""
+    from remmerg.maps.rosbag import read_bag
+
+    if len(paths) != 1:
+        raise MapFormatError("replay a bag alone (one --replay BAG)", paths[0])
+    robots = read_bag(paths[0], topics=topic)
+    if len(robots) != 1:
+        raise MapFormatError(f"bag holds {len(robots)} OccupancyGrid topics "
+                             f"({', '.join(r.topic for r in robots[:4])}): pick one with --topic",
+                             paths[0])
+    return robots[0].robot, list(robots[0].stages)
+
+
 def load_world(spec: str) -> OccupancyGrid:
     """A world grid: a map YAML path, or ``generated[:SEED]`` for generated rooms."""
-    from remmerg.sim import generate_rooms
+    from remmerg.robot_side.sim import generate_rooms
 
     if spec.startswith("generated"):
         _, _, seed = spec.partition(":")
         # 2 x 4 furnished rooms: varied enough that robots' partial maps are not
         # ambiguous (a 2 x 3 building of bare rooms is refused by the engine's guard).
         return generate_rooms(int(seed or 0), rows=2, cols=4, boxes=5)
-    from remmerg.mapio import read_map
+    from remmerg.maps.mapio import read_map
 
     return read_map(spec)
 
 
 class SimSource(MapSource):
-    """A simulated robot (remmerg.sim.SimRobot) exploring a world, faster than real time.
+    """A simulated robot (remmerg.robot_side.sim.SimRobot) exploring a world, faster than real time.
 
     Robot ``index`` of ``count`` starts at the ``index``-th of the start poses
     drawn with ``fleet_seed``, so N node processes given the same world and seed
@@ -139,7 +163,7 @@ class SimSource(MapSource):
     def __init__(self, world: str, *, index: int = 0, count: int = 1, fleet_seed: int = 0,
                  speed: float = 4.0, step: float = 0.05, sensor: str = "range",
                  spread: float | None = None) -> None:
-        from remmerg.sim import SimRobot, World, start_poses
+        from remmerg.robot_side.sim import SimRobot, World, start_poses
 
         if not 0 <= index < count:
             raise ValueError(f"robot index {index} outside 0..{count - 1}")
@@ -183,8 +207,8 @@ class RoombaSource(MapSource):
     def __init__(self, url: str, *, config: Any = None, resolution: float = 0.1,
                  seed: int = 0, drive: bool = True, localizer: Any = None,
                  roomba: Any = None) -> None:
-        from remmerg.mapping import FilterParams, Mapper
-        from remmerg.sim import Explorer, ExplorerParams, RobotGeometry
+        from remmerg.robot_side.mapping import FilterParams, Mapper
+        from remmerg.robot_side.sim import Explorer, ExplorerParams, RobotGeometry
 
         from .roomba import Roomba
 

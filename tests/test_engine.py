@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 
 from remmerg.codec.state import pack_state, unpack_state
-from remmerg.engine import Engine, EngineParams, merge_count
-from remmerg.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
-from remmerg.merger import Candidate, LocalMerger, MergeOptions, MergeResult
-from remmerg.render import render_roots
-from remmerg.transform import Rigid2D
-from remmerg.tree import DELETED
+from remmerg.global_merging.engine import Engine, EngineParams, merge_count
+from remmerg.global_merging.tree import DELETED
+from remmerg.local_merging.local_merger import Candidate, LocalMerger, MergeOptions, MergeResult
+from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
+from remmerg.maps.render import render_roots
+from remmerg.maps.transform import Rigid2D
 
 RES = 0.1
 
@@ -241,17 +241,27 @@ def assert_global_map_holds_every_local_map(engine: Engine, summary: dict) -> No
         assert np.array_equal(g_states[known], placed[known]), name
 
 
-def test_the_guards_refuse_the_ambiguous_early_merges():
-    engine = staged_engine()
+@pytest.mark.parametrize("ratio", [0.0, 3.0])
+def test_the_guards_refuse_the_ambiguous_early_merges(ratio):
+    engine = staged_engine(ambiguity_ratio=ratio)
     stages = run_stages(engine)
     refused = [ev for ev, _ in stages[0] if ev.kind == "fail" and "ambiguous" in ev.reason]
     assert refused and not any(ev.kind == "accept" for ev, _ in stages[0])
     summary = engine.summary()
-    assert summary["largest"] == 3
     for h in summary["hypotheses"]:
         frames = (engine.tree.leftmost(h["left"]), engine.tree.leftmost(h["right"]))
         assert is_true(Rigid2D(h["x"], h["y"], h["yaw"]), frames)
-    assert_global_map_holds_every_local_map(engine, summary)
+    if ratio == 0:
+        # The fixed margin drops B + C at stage 2 (a rival at 0.955), and the
+        # merges made again from A + C join all three.
+        assert summary["largest"] == 3
+        assert_global_map_holds_every_local_map(engine, summary)
+    else:
+        # The ratio keeps B + C (the rival leaves 9x its disagreement), but A has
+        # a distinct placement scoring 1.000 against B + C at this stage: refused.
+        assert summary["largest"] == 2
+        last = [ev for ev, _ in stages[-1] if ev.kind == "fail" and ev.right == "A"]
+        assert last and "ambiguous: best distinct rival 1.000" in last[-1].reason
 
 
 def test_save_load_restores_an_identical_engine():

@@ -178,7 +178,7 @@ class Collector:
     def __init__(self, session: Any) -> None:
         from remmerg.node.session import Mailbox
 
-        from remmerg.codec.wire import map_key, tree_key
+        from remmerg.codec.keys import map_key, tree_key
 
         self.box = Mailbox()
         self.session = session
@@ -207,7 +207,7 @@ class Collector:
 
     def refresh(self) -> None:
         """Ask for the latest tree and maps (what was missed while starting up)."""
-        from remmerg.codec.wire import map_key, tree_key
+        from remmerg.codec.keys import map_key, tree_key
 
         self.session.get(tree_key(FLEET), handler=self.box.on_reply, timeout=2.0)
         self.session.get(map_key(FLEET), handler=self.box.on_reply, timeout=2.0)
@@ -228,7 +228,7 @@ def _remove_previous_roots(out: Path) -> None:
 
 def _write_outputs(out: Path, world: str, work: Path, col: Collector) -> dict[str, Any]:
     """DIR/tree.json, DIR/truth.json and DIR/ROOT.yaml/.pgm of every root."""
-    from remmerg.render import render_roots
+    from remmerg.maps.render import render_roots
 
     out.mkdir(parents=True, exist_ok=True)
     _remove_previous_roots(out)
@@ -356,9 +356,9 @@ def _check_config(cfg: DemoConfig) -> None:
         _positive(name.replace("_", "-"), getattr(cfg, name))
     if not 0 <= cfg.port <= 65535:
         raise UsageError(f"--port must lie in [0, 65535], got {cfg.port}")
-    from remmerg.node.merger import _engine_params
+    from remmerg.node.merge_service_process import _engine_params
 
-    from remmerg.engine import EngineParams
+    from remmerg.global_merging.engine import EngineParams
 
     params = _engine_params(cfg.param)  # NodeUsageError (exit 2) on a bad NAME=VALUE
     try:

@@ -37,11 +37,19 @@ def _free_port() -> int:
 
 
 def _fleet():
-    from remmerg.tools.bench_viewer import synthetic_fleet
+    from remmerg.tools.benchmarks.viewer import synthetic_fleet
 
     maps, tree, poses = synthetic_fleet(N_ROBOTS, CELLS, seed=SEED, roots=2)
     tree = {**tree, "fleet": FLEET, "merger_id": "feed", "stamp": 1.0}
     return maps, tree, poses
+
+
+#: A rejected entry of score 1.000 (refused by a guard, later deleted): its reason is
+#: what a person opens the panel for, and must be on the page in full.
+REFUSED = {"left": "r2", "right": "r3", "x": 0.25, "y": 2.0, "yaw": -1.2, "score": 1.0,
+           "threshold": 0.95, "kind": "deleted",
+           "reason": "ambiguous: best distinct rival 0.990 within 0.05 of 1.000 (half-turn about "
+                     "the overlap)"}
 
 
 def _tree_v2(tree: dict) -> dict:
@@ -49,7 +57,7 @@ def _tree_v2(tree: dict) -> dict:
     rej = {"left": "r1", "right": "r4", "x": 1.5, "y": -0.5, "yaw": 0.4, "score": 0.52,
            "kind": "proposal", "reason": "best candidate 0.520 < threshold 0.950"}
     hyps = [{**h, "merger": "features"} for h in tree["hypotheses"]]
-    return {**tree, "version": 2, "rejected": [rej], "hypotheses": hyps,
+    return {**tree, "version": 2, "rejected": [REFUSED, rej], "hypotheses": hyps,
             "events": [{"kind": "rejected", "left": "r1", "right": "r4", "score": 0.52}]}
 
 
@@ -57,7 +65,7 @@ def _tree_v2(tree: dict) -> dict:
 def feed_main(port: int) -> None:
     """Publish on command (stdin JSON lines), answer queries with the latest, hold tokens."""
     from remmerg.node.session import ZenohOptions, open_session, publisher
-    from remmerg.tools.bench_viewer import encode_tree_dict
+    from remmerg.tools.benchmarks.viewer import encode_tree_dict
 
     from remmerg.codec.wire import encode_map
 
@@ -228,7 +236,7 @@ def _expected_pictures(maps_sent: set[str], tree: dict) -> dict[str, np.ndarray]
     from remmerg.tools.viewer_model import colourize, crop_known
 
     from remmerg.codec.wire import decode_map, encode_map
-    from remmerg.render import render_roots
+    from remmerg.maps.render import render_roots
 
     maps, _, poses = _fleet()
     wire = {r: decode_map(encode_map(r, 1, maps[r], fleet=FLEET, pose=poses[r], stamp=1.0)).grid
@@ -294,10 +302,14 @@ def test_viewer_page_follows_the_fleet(tmp_path):
         assert ">0.520 &lt; 0.950</td>" in dom and 'class="merger"' in dom and ">features<" in dom
         assert int(re.search(r'data-updates="(\d+)"', dom).group(1)) >= 2
         _assert_pictures(viewer, st, _expected_pictures({"r1", "r2", "r3", "r4"}, _tree_v2(tree)))
-        assert [(r["left"], r["right"]) for r in st["rejected"]] == [("r1", "r4")]
+        assert [(r["left"], r["right"]) for r in st["rejected"]] == [("r1", "r4"), ("r2", "r3")]
         shot = tmp_path / "viewer.png"
         dom = _chromium(viewer.url)
         assert 'data-version="2"' in dom and 'data-rejected="r1|r4"' in dom
+        # the reason of each entry in full, on a row of its own across the panel
+        why = re.findall(r'<tr class="why[^"]*" title="[^"]*"><td colspan="4">([^<]*)</td>', dom)
+        assert why == ["0.520 &lt; 0.950",
+                       "ambiguous: rival 0.990 within 0.05 of 1.000 (half-turn about the overlap)"], why
         assert all(f'data-root="{r}" data-complete="true"' in dom for r in tree["roots"])
         for h in tree["hypotheses"]:
             assert f'data-node="{h["id"]}"' in dom
@@ -340,9 +352,9 @@ def test_viewer_page_follows_the_fleet(tmp_path):
 
 def _write_stages(out: Path) -> tuple[list[Path], dict[str, int]]:
     """Each robot replays two stages: its map with the left half unknown, then all of it."""
-    from remmerg.tools.bench_viewer import synthetic_fleet
+    from remmerg.tools.benchmarks.viewer import synthetic_fleet
 
-    from remmerg.mapio import write_map
+    from remmerg.maps.mapio import write_map
 
     maps, _, _ = synthetic_fleet(3, 120, seed=11)
     dirs = []
@@ -379,7 +391,7 @@ def test_viewer_against_merger_and_robots(tmp_path):
     """Real robot and merger processes: the page shows the merger's latest tree, rebuilt."""
     from remmerg.tools.viewer_model import colourize, crop_known
 
-    from remmerg.render import render_roots
+    from remmerg.maps.render import render_roots
 
     zport = _free_port()
     dirs, known = _write_stages(tmp_path / "fleet")
