@@ -102,6 +102,7 @@ class EngineParams:
     margin_overlap: float = 0.0
     min_constraint: float = DEFAULT_MIN_CONSTRAINT
     ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO
+    slide_search: bool = True
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
     settle_cycles: bool = True
@@ -141,6 +142,7 @@ class EngineParams:
                           margin_overlap=self.margin_overlap,
                           min_constraint=self.min_constraint,
                           ambiguity_ratio=self.ambiguity_ratio,
+                          slide_search=self.slide_search,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 
     def merge_options(self) -> MergeOptions:

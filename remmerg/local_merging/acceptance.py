@@ -31,18 +31,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from ..maps.grid import OccupancyGrid
 from ..maps.transform import Rigid2D
-from .constraint import DEFAULT_MIN_CONSTRAINT, constraint_ratio
+from .constraint import DEFAULT_MIN_CONSTRAINT, constraint_axes
 from .evalim import EvalResult
 from .local_merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merger
 from .refinement import refine
 from .rivals import probe_rival
 
 __all__ = ["AcceptRule", "MAX_ALTERNATIVES", "Verdict", "best_rival", "distinct_alternatives",
-           "guard", "judge", "known_area", "pinned", "probe_rival_placement", "probe_score"]
+           "guard", "judge", "known_area", "pinned", "probe_rival_placement", "probe_score",
+           "slide_rival"]
 
 
 #: ``AcceptRule.ambiguity_ratio``: a rival must leave less than 3 times the
@@ -53,6 +56,12 @@ DEFAULT_AMBIGUITY_RATIO = 3.0
 #: The least disagreement ``1 - score`` a ratio is taken of: at a score of 1.0
 #: every rival would otherwise be infinitely worse.
 DISAGREEMENT_FLOOR = 0.005
+#: The same floor for slides along a corridor (:func:`pinned`): a slide that moves
+#: one doorway off its place leaves ~1 % of a clean corridor unexplained
+#: (tests/test_constraint.py), a slide along a bare corridor nothing. A rival
+#: found by sliding must come closer than a rival found elsewhere, because the
+#: slide search looks for it on purpose along the one direction the walls leave free.
+SLIDE_DISAGREEMENT_FLOOR = 0.002
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,7 +83,10 @@ class AcceptRule:
     ``ambiguity_ratio``: a rival within ``ambiguity`` of the best is still not
     ambiguous when it leaves at least this many times the best's disagreement
     (``1 - score``, at least :data:`DISAGREEMENT_FLOOR`) unexplained (0: the
-    fixed margin alone, the rule before session 4).
+    fixed margin alone, the rule before session 4); ``slide_search``: a
+    placement below ``min_constraint`` is refused only when a slide along its
+    shared walls (up to ``slide_metres``) rivals it (:func:`pinned`; False: the
+    ratio alone refuses, the rule before session 4).
     """
 
     threshold: float = DEFAULT_THRESHOLD
@@ -90,6 +102,8 @@ class AcceptRule:
     margin_overlap: float = 0.0
     min_constraint: float = DEFAULT_MIN_CONSTRAINT
     ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO
+    slide_search: bool = True
+    slide_metres: float = 6.0
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
@@ -196,7 +210,7 @@ def probe_score(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: 
 
 
 def guard(score: float, rival: float | None, overlap_fraction: float | None,
-          rule: AcceptRule) -> tuple[str, str]:
+          rule: AcceptRule, *, floor: float = DISAGREEMENT_FLOOR) -> tuple[str, str]:
     """(note, refusal) for a candidate at or above the threshold: refusal is why
     a guard refuses it ("" when none does), note the evidence."""
     note = "" if rival is None else f"best distinct rival {rival:.3f}"
@@ -204,7 +218,7 @@ def guard(score: float, rival: float | None, overlap_fraction: float | None,
     if rule.margin_overlap > 0 and overlap_fraction:
         margin *= max(1.0, rule.margin_overlap / overlap_fraction)
     if rule.ambiguity > 0 and rival is not None and rival > score - margin:
-        ratio = (1.0 - rival) / max(1.0 - score, DISAGREEMENT_FLOOR)
+        ratio = (1.0 - rival) / max(1.0 - score, floor)
         if rule.ambiguity_ratio <= 0 or ratio < rule.ambiguity_ratio:
             return note, f"ambiguous: {note} within {margin:.3f}"
         note += f" (within {margin:.3f}, but it leaves {ratio:.1f}x the disagreement)"
@@ -294,21 +308,73 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
                                              best.score - 2 * rule.ambiguity, dist=dist,
                                              angle=angle)
     if not refusal:
-        note, refusal = pinned(a, b, best.transform, rule, note)
+        ev = evaluate or (options or MergeOptions()).evaluator(a, b).evaluate
+        note, refusal = pinned(a, b, best.transform, rule, note, evaluate=ev, score=best.score,
+                               cell=cell)
     return Verdict(not refusal, best.score, rule.threshold, rival, frac, refusal, note,
                    alternatives)
 
 
 def pinned(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, rule: AcceptRule,
-           note: str = "") -> tuple[str, str]:
+           note: str = "", *, evaluate: Callable[[Rigid2D], EvalResult] | None = None,
+           score: float | None = None, cell: float | None = None) -> tuple[str, str]:
     """(note, refusal) of the degeneracy test (:mod:`remmerg.constraint`) for b
     placed in a by ``t``: ``note`` extended with the constraint ratio, refusal
-    "" unless the ratio is below ``rule.min_constraint`` (0: no test)."""
+    "" unless the ratio is below ``rule.min_constraint`` (0: no test).
+
+    Shared walls that all run one way are not refused for that alone when
+    ``evaluate`` and ``score`` are given and ``rule.slide_search`` is on: ``t`` is
+    slid along the walls (:func:`slide_rival`), and only a slid placement that
+    rivals ``t`` (within ``rule.ambiguity``, by the ratio rule too) refuses it. A
+    doorway, a wall's end or a corner that the ratio weighs little still pins the
+    placement; a corridor that is the same all along, or repeats (shelf bays,
+    pillars), does not.
+    """
     if rule.min_constraint <= 0:
         return note, ""
-    ratio, _ = constraint_ratio(a, b, t)
+    ratio, _, weak = constraint_axes(a, b, t)
     note += f"{'; ' if note else ''}constraint {ratio:.2f}"
     if ratio >= rule.min_constraint:
         return note, ""
-    return note, (f"degenerate overlap: the shared walls pin the placement in one "
-                  f"direction only (constraint {ratio:.2f} < {rule.min_constraint:.2f})")
+    refusal = (f"degenerate overlap: the shared walls pin the placement in one "
+               f"direction only (constraint {ratio:.2f} < {rule.min_constraint:.2f})")
+    if evaluate is None or score is None or not rule.slide_search:
+        return note, refusal
+    cell = cell or max(a.resolution, b.resolution)
+    slid = slide_rival(evaluate, t, weak, cell, rule)
+    if slid is None:
+        return note + "; no slide along the walls scores", ""
+    s_slid, offset = slid
+    _, ambiguous = guard(score, s_slid, None, replace(rule, margin_overlap=0.0),
+                         floor=SLIDE_DISAGREEMENT_FLOOR)
+    if ambiguous:
+        return note, (f"{refusal}, and a slide of {offset:+.1f} m along them scores "
+                      f"{s_slid:.3f}")
+    return note + f"; pinned along the walls (best slide {s_slid:.3f} at {offset:+.1f} m)", ""
+
+
+def slide_rival(evaluate: Callable[[Rigid2D], EvalResult], t: Rigid2D, axis: np.ndarray,
+                cell: float, rule: AcceptRule) -> tuple[float, float] | None:
+    """Best score of ``t`` slid along ``axis`` (a unit vector in the first map's
+    frame) by at least ``rule.rival_cells`` cells and at most ``rule.slide_metres``:
+    (score, offset in metres), or None when no slid placement overlaps enough to be
+    scored. The slide stays on the axis (the best few offsets are searched cell by
+    cell around): a free hill-climb would also step across the walls, where
+    unknown space beyond them forgives any misfit."""
+    lo, hi = rule.rival_cells * cell, max(rule.slide_metres, 2 * rule.rival_cells * cell)
+    step = max(2.0 * cell, (hi - lo) / 24)
+    offsets = np.arange(lo, hi + 1e-9, step)
+
+    def at(d: float) -> float:
+        return evaluate(Rigid2D(float(d * axis[0]), float(d * axis[1]), 0.0) @ t).score
+
+    tried = sorted(((at(d), float(d)) for d in (*offsets, *(-offsets))), reverse=True)
+    if not tried or tried[0][0] <= 0:
+        return None
+    best = tried[0]
+    for _, d in tried[:3]:
+        for k in range(-3, 4):
+            e = d + k * cell
+            if abs(e) >= lo and (sc := at(e)) > best[0]:
+                best = (sc, e)
+    return best

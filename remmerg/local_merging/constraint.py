@@ -36,7 +36,7 @@ import numpy as np
 from ..maps.grid import OCCUPIED, OccupancyGrid
 from ..maps.transform import Rigid2D
 
-__all__ = ["DEFAULT_MIN_CONSTRAINT", "constraint_ratio"]
+__all__ = ["DEFAULT_MIN_CONSTRAINT", "constraint_axes", "constraint_ratio"]
 
 #: The acceptance rule's floor on the ratio (``AcceptRule.min_constraint``): the
 #: weaker direction must hold at least a fifth of the stronger's wall evidence.
@@ -58,6 +58,13 @@ _TENSOR_POINTS = 1000
 
 def constraint_ratio(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, *,
                      tol_cells: float = 1.5) -> tuple[float, int]:
+    """(ratio, matched) of :func:`constraint_axes`."""
+    ratio, matched, _ = constraint_axes(a, b, t, tol_cells=tol_cells)
+    return ratio, matched
+
+
+def constraint_axes(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, *,
+                    tol_cells: float = 1.5) -> tuple[float, int, np.ndarray]:
     """(ratio, matched): how evenly the walls shared by ``a`` and ``b`` (placed by
     ``t``) constrain the placement in every direction, and how many wall points
     matched.
@@ -65,20 +72,24 @@ def constraint_ratio(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, *,
     ``ratio`` is the smaller over the larger eigenvalue of the summed structure
     tensors (unit trace) of A's walls at B's matched wall points: 1 for walls in
     all directions alike, 0 for walls all parallel (or fewer than 3 matched points).
+    The third value is the weakly held direction: a unit vector in A's world
+    frame along which the shared walls run (the eigenvector of the smaller
+    eigenvalue; (1, 0) when nothing matched).
     """
+    none = np.array([1.0, 0.0])
     rb, cb = np.nonzero(b.states() == OCCUPIED)
     if rb.size == 0:
-        return 0.0, 0
+        return 0.0, 0, none
     step = max(1, rb.size // _SAMPLES)
     rc = a.lattice.world_to_cell(t.apply(b.lattice.cell_to_world(rb[::step], cb[::step])))
     rc = rc[a.lattice.contains(rc)]
     if len(rc) < 3:
-        return 0.0, 0
+        return 0.0, 0, none
     r0, c0 = np.maximum(rc.min(axis=0) - _MARGIN, 0)
     r1, c1 = np.minimum(rc.max(axis=0) + _MARGIN + 1, a.shape)
     occ = a.states()[r0:r1, c0:c1] == OCCUPIED
     if not occ.any():
-        return 0.0, 0
+        return 0.0, 0, none
     rc = rc - (r0, c0)
     # Matched: within tol_cells of one of A's wall cells (a dilation by that disk).
     k = int(tol_cells)
@@ -88,7 +99,7 @@ def constraint_ratio(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, *,
     rc = rc[near[rc[:, 0], rc[:, 1]] > 0]
     matched = len(rc)
     if matched < 3:
-        return 0.0, matched
+        return 0.0, matched, none
     # Local wall orientation: the structure tensor of A's walls (outer products of
     # the occupancy gradient, Gaussian-averaged over _SIGMA) at each matched point,
     # each point weighted alike (unit trace). On a wall's centre line the gradient
@@ -109,8 +120,14 @@ def constraint_ratio(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, *,
     tr = jxx + jyy
     ok = tr > 1e-9
     if ok.sum() < 3:
-        return 0.0, matched
+        return 0.0, matched, none
     s = np.array([[np.sum(jxx[ok] / tr[ok]), np.sum(jxy[ok] / tr[ok])],
                   [np.sum(jxy[ok] / tr[ok]), np.sum(jyy[ok] / tr[ok])]])
-    lo, hi = np.linalg.eigvalsh(s)
-    return (float(max(lo, 0.0) / hi) if hi > 0 else 0.0), matched
+    (lo, hi), vecs = np.linalg.eigh(s)
+    # The tensor is in image axes (x = column, y = row); rows run along A's
+    # lattice y axis and columns along x, so the image vector maps to A's frame
+    # through the lattice rotation.
+    vx, vy = vecs[0, 0], vecs[1, 0]
+    c, s_ = math.cos(a.origin.yaw), math.sin(a.origin.yaw)
+    weak = np.array([c * vx - s_ * vy, s_ * vx + c * vy])
+    return (float(max(lo, 0.0) / hi) if hi > 0 else 0.0), matched, weak
