@@ -154,3 +154,56 @@ def test_an_overlap_scaled_margin_asks_thin_overlaps_for_a_clearer_win():
     note, refusal = guard(0.98, 0.92, 0.25, AcceptRule(margin_overlap=0.5, ambiguity_ratio=0))
     assert refusal.startswith("ambiguous") and "0.100" in refusal
     assert guard(0.98, 0.92, 0.6, AcceptRule(margin_overlap=0.5))[1] == ""  # ample overlap
+
+
+# -- session 4: evidence-based margins and shares (issue 13) ---------------------------
+@pytest.mark.parametrize("best, rival, ratio, ambiguous", [
+    (0.98, 0.94, 3.0, False),   # within 0.05, but the rival leaves 3x the disagreement
+    (0.98, 0.94, 0.0, True),    # the fixed margin alone (before session 4)
+    (0.97, 0.94, 3.0, True),    # 2x: the rival explains the maps nearly as well
+    (1.00, 0.99, 3.0, True),    # a perfect best: the disagreement floor (0.005) applies
+    (1.00, 0.98, 3.0, False),
+])
+def test_a_rival_is_ambiguous_only_if_it_explains_the_maps_nearly_as_well(
+        best, rival, ratio, ambiguous):
+    _, refusal = guard(best, rival, 0.5, AcceptRule(ambiguity_ratio=ratio))
+    assert refusal.startswith("ambiguous") == ambiguous
+
+
+def test_overlap_shares_are_of_areas_whatever_the_resolutions():
+    from remmerg.maps.grid import OccupancyGrid
+
+    w = asymmetric_room()
+    a, fine = window(w, 0, 55), window(w, 45, 80, frame_x=3.0)
+    # the same view of the room at twice the cell size
+    coarse_states = np.ascontiguousarray(fine.states()[::2, ::2])
+    coarse = OccupancyGrid.from_states(coarse_states, 2 * RES, fine.origin)
+    rule = AcceptRule(probe_rivals=False, rival_mergers=(), min_constraint=0.0)
+    t = Rigid2D(3.0, 0.0, 0.0)
+    v_fine, v_coarse = judge(a, fine, one(a, fine, t), rule), judge(a, coarse, one(a, coarse, t), rule)
+    assert v_fine.overlap_fraction == pytest.approx(v_coarse.overlap_fraction, rel=0.15)
+    assert v_coarse.overlap_fraction <= 1.05
+
+
+def test_a_merge_of_components_is_measured_per_contributing_map():
+    w = asymmetric_room()
+    a, b = window(w, 0, 55), window(w, 45, 80, frame_x=3.0)
+    res = one(a, b, Rigid2D(3.0, 0.0, 0.0))
+    rule = AcceptRule(accept_overlap=0.5, probe_rivals=False, rival_mergers=(), min_constraint=0)
+    assert not judge(a, b, res, rule).accepted  # a third of B: thin
+    # As parts of components whose largest local map is the size of that overlap,
+    # the same shared cells are the whole of a map: not thin.
+    shared = res.best.overlap_cells * RES ** 2
+    v = judge(a, b, res, rule, reference_area=shared)
+    assert v.accepted and v.overlap_fraction == pytest.approx(1.0)
+
+
+def test_an_ambiguous_refusal_keeps_its_alternatives_for_the_fleet():
+    w = aisles()
+    a, b = window(w, 0, 240), window(w, 60, 140, frame_x=6.0)
+    res = one(a, b, Rigid2D(6.0, 0.0, 0.0))
+    v = judge(a, b, res, AcceptRule(rival_mergers=()))
+    assert v.refusal.startswith("ambiguous")
+    (best, s0), *others = v.alternatives
+    assert best == res.best.transform and s0 == res.best.score and others
+    assert all(s >= s0 - 0.1 for _, s in others)

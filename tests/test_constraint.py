@@ -141,3 +141,62 @@ def test_component_merging_applies_the_same_test():
     assert engine.summary()["largest"] == 2
     assert any(e.kind == "fail" and (e.merger or "").endswith("+component")
                and "degenerate overlap" in (e.reason or "") for e in events)
+
+
+# -- corners, junctions, doorways and dead ends pin a placement (issue 13) -----------
+def open_corridor(feature: str) -> np.ndarray:
+    """A bare corridor (walls on rows 10 and 30, no pillars) with one feature."""
+    w = np.full((80, 300), UNKNOWN, np.int8)
+    w[11:30, :] = FREE
+    w[10, :] = w[30, :] = OCCUPIED
+    if feature == "doorway":  # a 1 m door in the upper wall, the room behind it seen
+        w[30, 150:160] = FREE
+        w[31:60, 130:180] = FREE
+        w[60, 129:181] = OCCUPIED
+        w[30:61, 129] = w[30:61, 180] = OCCUPIED
+        w[30, 150:160] = FREE
+    elif feature == "corner":  # the corridor turns up at column 240 and ends there
+        w[11:30, 241:] = UNKNOWN
+        w[10:31, 241] = OCCUPIED
+        w[30, 221:241] = FREE
+        w[30:75, 221:241] = FREE
+        w[30:75, 220] = w[10:75, 241] = OCCUPIED
+        w[30, 220] = OCCUPIED
+    elif feature == "dead end":  # a wall across the corridor at column 250
+        w[11:30, 250] = OCCUPIED
+        w[11:30, 251:] = UNKNOWN
+    return w
+
+
+@pytest.mark.parametrize("feature", ["doorway", "corner", "dead end"])
+def test_an_overlap_holding_a_corner_a_doorway_or_a_dead_end_is_not_refused(feature):
+    w = open_corridor(feature)
+    a, b = window(w, 0, 270, Rigid2D.identity()), window(w, 110, 300, FRAME_B)
+    v = judge(a, b, one(a, b, FRAME_B), AcceptRule(probe_rivals=False, rival_mergers=()))
+    assert v.score is not None and v.score >= 0.95
+    assert v.accepted, v.reason
+
+
+def test_a_bare_corridor_is_refused_because_sliding_along_it_fits_as_well():
+    w = open_corridor("none")
+    a, b = window(w, 0, 190, Rigid2D.identity()), window(w, 110, 300, FRAME_B)
+    v = judge(a, b, one(a, b, FRAME_B), AcceptRule(probe_rivals=False, rival_mergers=()))
+    assert not v.accepted and "a slide of" in v.refusal
+    # without the slide search the ratio alone refuses it, as before session 4
+    v = judge(a, b, one(a, b, FRAME_B),
+              AcceptRule(probe_rivals=False, rival_mergers=(), slide_search=False))
+    assert not v.accepted and "slide" not in v.refusal
+
+
+def test_the_weak_axis_runs_along_the_shared_walls_in_the_first_maps_frame():
+    from remmerg.local_merging.constraint import constraint_axes
+
+    w = open_corridor("none")
+    for yaw in (0.0, 40.0, 120.0):
+        frame = Rigid2D(1.0, -2.0, math.radians(yaw))
+        a = window(w, 0, 190, frame)  # A's own frame turned: the corridor runs at -yaw
+        b = window(w, 110, 300, FRAME_B)
+        t = frame.inverse() @ FRAME_B
+        ratio, _, axis = constraint_axes(a, b, t)
+        along = np.array([math.cos(-math.radians(yaw)), math.sin(-math.radians(yaw))])
+        assert ratio < 0.05 and abs(float(axis @ along)) > 0.99, yaw

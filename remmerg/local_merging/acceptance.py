@@ -353,20 +353,31 @@ def pinned(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, rule: AcceptRule,
     return note + f"; pinned along the walls (best slide {s_slid:.3f} at {offset:+.1f} m)", ""
 
 
+#: A slid placement is weighed only while it keeps this share of the placement's
+#: overlap: sliding a map off the other's known area leaves its distinctive part
+#: (a room seen through a door, a corridor's end) over unknown cells, which EvaLIM
+#: does not count for or against -- that tests how far the maps reach, not how
+#: firmly the walls pin the placement.
+SLIDE_KEEP_OVERLAP = 0.75
+
+
 def slide_rival(evaluate: Callable[[Rigid2D], EvalResult], t: Rigid2D, axis: np.ndarray,
                 cell: float, rule: AcceptRule) -> tuple[float, float] | None:
     """Best score of ``t`` slid along ``axis`` (a unit vector in the first map's
     frame) by at least ``rule.rival_cells`` cells and at most ``rule.slide_metres``:
-    (score, offset in metres), or None when no slid placement overlaps enough to be
-    scored. The slide stays on the axis (the best few offsets are searched cell by
+    (score, offset in metres), or None when no slid placement keeps
+    :data:`SLIDE_KEEP_OVERLAP` of ``t``'s overlap. The slide stays on the axis (the best few offsets are searched cell by
     cell around): a free hill-climb would also step across the walls, where
     unknown space beyond them forgives any misfit."""
     lo, hi = rule.rival_cells * cell, max(rule.slide_metres, 2 * rule.rival_cells * cell)
     step = max(2.0 * cell, (hi - lo) / 24)
     offsets = np.arange(lo, hi + 1e-9, step)
 
+    keep = SLIDE_KEEP_OVERLAP * evaluate(t).overlap_cells
+
     def at(d: float) -> float:
-        return evaluate(Rigid2D(float(d * axis[0]), float(d * axis[1]), 0.0) @ t).score
+        r = evaluate(Rigid2D(float(d * axis[0]), float(d * axis[1]), 0.0) @ t)
+        return r.score if r.overlap_cells >= keep else 0.0
 
     tried = sorted(((at(d), float(d)) for d in (*offsets, *(-offsets))), reverse=True)
     if not tried or tried[0][0] <= 0:
