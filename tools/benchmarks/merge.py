@@ -173,9 +173,11 @@ def fleet_for(world: str, robots: int, seed: int, duration: float, stages: int,
 
     from remmerg.tools.dataset import MIXED_PROFILES, make_fleet
 
-    FLEET_CACHE.mkdir(parents=True, exist_ok=True)
     tag = "_mixed" if mixed else ""
-    path = FLEET_CACHE / f"{world}_r{robots}_s{seed}_d{duration:.0f}_st{stages}{tag}.pkl"
+    # Pickles name their classes' modules: one cache per package layout.
+    layout = OccupancyGrid.__module__.replace(".", "-")
+    path = FLEET_CACHE / layout / f"{world}_r{robots}_s{seed}_d{duration:.0f}_st{stages}{tag}.pkl"
+    path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
         with path.open("rb") as f:
             return pickle.load(f)
