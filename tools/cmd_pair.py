@@ -67,10 +67,12 @@ class PairConfig:
     ambiguity: float = AcceptRule().ambiguity
     accept_overlap: float = AcceptRule().accept_overlap
     min_constraint: float = AcceptRule().min_constraint
+    ambiguity_ratio: float = AcceptRule().ambiguity_ratio
 
     def rule(self) -> AcceptRule:
         return AcceptRule(threshold=self.threshold, ambiguity=self.ambiguity,
-                          accept_overlap=self.accept_overlap, min_constraint=self.min_constraint)
+                          accept_overlap=self.accept_overlap, min_constraint=self.min_constraint,
+                          ambiguity_ratio=self.ambiguity_ratio)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -132,7 +134,8 @@ def parse_config(argv: list[str] | None) -> PairConfig:
     if merger not in available_mergers():
         raise UsageError(f"unknown merger {merger!r}; available: {', '.join(available_mergers())}")
     return PairConfig(a.map_a, a.map_b, a.hset, a.dmax, a.threshold, merger, a.time_budget,
-                      a.json, a.quiet, a.ambiguity, a.accept_overlap, a.min_constraint)
+                      a.json, a.quiet, a.ambiguity, a.accept_overlap, a.min_constraint,
+                      a.ambiguity_ratio)
 
 
 def run(config: PairConfig) -> tuple[MergeResult, Verdict]:

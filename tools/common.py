@@ -42,7 +42,8 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def add_guard_options(p: argparse.ArgumentParser) -> None:
-    """``--ambiguity``, ``--accept-overlap`` and ``--min-constraint``: the guards of
+    """``--ambiguity``, ``--accept-overlap``, ``--min-constraint`` and
+    ``--ambiguity-ratio``: the guards of
     the acceptance rule (:class:`remmerg.local_merging.acceptance.AcceptRule`), shared by ``pair``
     and ``merge``."""
     from remmerg.local_merging.acceptance import AcceptRule
@@ -58,6 +59,10 @@ def add_guard_options(p: argparse.ArgumentParser) -> None:
                    help="refuse a placement whose shared walls pin it in one direction only: "
                         "the weaker direction's share of the wall evidence below C (a stretch "
                         f"of corridor; default {rule.min_constraint}; 0: the thesis's rule)")
+    p.add_argument("--ambiguity-ratio", type=float, default=rule.ambiguity_ratio, metavar="R",
+                   help="a rival within the --ambiguity margin is still not ambiguous when it "
+                        "leaves R times the best's disagreement (1 - score) unexplained "
+                        f"(default {rule.ambiguity_ratio}; 0: the fixed margin alone)")
 
 
 def check_guard_options(a: argparse.Namespace) -> None:
@@ -66,6 +71,8 @@ def check_guard_options(a: argparse.Namespace) -> None:
                     ("--min-constraint", a.min_constraint)):
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
             raise UsageError(f"{flag} must lie in [0, 1], got {v}")
+    if not (math.isfinite(a.ambiguity_ratio) and a.ambiguity_ratio >= 0.0):
+        raise UsageError(f"--ambiguity-ratio must be >= 0, got {a.ambiguity_ratio}")
 
 
 def shared_maps() -> Path:
