@@ -48,7 +48,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import WireFormatError
-from ..local_merging.acceptance import Verdict, judge, known_area, pinned
+from ..local_merging.acceptance import (
+    Verdict,
+    distinct_alternatives,
+    judge,
+    known_area,
+    pinned,
+)
 from ..local_merging.evalim import EvalResult, PairEvaluator
 from ..local_merging.local_merger import Candidate, LocalMerger, MergeResult, get_merger
 from ..local_merging.refinement import refine
@@ -398,8 +404,29 @@ class Engine:
                         evaluate=self._evaluator(left, right).evaluate, extra=extra,
                         cell=self._cell(left), rejected=rejected,
                         reference_area=self._reference_area(left, right))
+        if best.score < thr:
+            self._keep_near_misses(left, right, res, thr, rule)
         return self._decide(left, right, best.transform, best.score, thr,
                             best.merger or res.merger or self.merger.name, "", emit, verdict)
+
+    def _keep_near_misses(self, left: str, right: str, res: MergeResult, thr: float,
+                          rule: Any) -> None:
+        """A best candidate just under the threshold may be the right placement of
+        a map whose overlap is noisy or small; its distinct candidates within
+        ``2 * ambiguity`` of the threshold are kept as loop evidence (a loop that
+        only they close must still pass the threshold where it is accepted)."""
+        if not self.params.settle_cycles or rule.ambiguity <= 0 or res.best is None:
+            return
+        floor = thr - 2 * rule.ambiguity
+        if res.best.score < floor:
+            return
+        dist, angle = rule.rival_cells * self._cell(left), math.radians(rule.rival_degrees)
+        alts = distinct_alternatives([(c.transform, c.score) for c in res.candidates[1:]],
+                                     res.best.transform, res.best.score, floor, dist=dist,
+                                     angle=angle)
+        p = Pending(self.tree.leftmost(left), self.tree.leftmost(right), alts,
+                    self.iteration, "under the threshold").oriented()
+        self._alternatives.setdefault(p.key(), p)
 
     def _doubted(self, left: str, right: str, floor: float,
                  skipped: Iterable[Candidate] = ()) -> list[tuple[Rigid2D, float, int]]:
@@ -468,8 +495,19 @@ class Engine:
                 return
 
     def _accept_closure(self, c: Closure, emit: Callable[[Event], None]) -> bool:
-        """Accept loop ``c`` as two hypotheses (x + y, then z on them) if both placements
-        pass EvaLIM, the degeneracy test and the rejected list on the current maps."""
+        """Accept loop ``c`` as two hypotheses -- its best-scoring pair first, then
+        the third item on the two -- if both placements pass EvaLIM, the
+        degeneracy test and the rejected list on the current maps."""
+        legs = [(c.x, c.y, c.z, c.xy, c.xz), (c.y, c.z, c.x, c.yz, c.xy.inverse()),
+                (c.x, c.z, c.y, c.xz, c.xy)]
+        scored = sorted(legs, key=lambda g: -self._evaluator(g[0], g[1]).evaluate(g[3]).score)
+        return self._accept_legs(*scored[0], c.error, emit)
+
+    def _accept_legs(self, x: str, y: str, z: str, xy: Rigid2D, xz: Rigid2D, error: float,
+                     emit: Callable[[Event], None]) -> bool:
+        """Accept ``y`` placed in ``x`` by ``xy``, then ``z`` placed by ``xz`` (in
+        ``x``'s frame) on the two."""
+        c = Closure(x, y, z, xy, xy.inverse() @ xz, xz, error)
         left, right = self._orient(c.x, c.y)
         t1 = c.xy if left == c.x else c.xy.inverse()
         tz = c.xz if left == c.x else c.xy.inverse() @ c.xz  # z in left's frame
