@@ -100,6 +100,14 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         self._iterating = False
         self._deferred: dict[str, float] = {}  # robot -> when its new version arrived
         self.fresh_maps = False  # new versions given to the engine since the last iteration
+        #: attempts per origin inherited from other mergers (remmerg.node.handover)
+        self.history_by: dict[str, list[list[Any]]] = dict(self.store.extra.get("history_by") or {})
+        #: other merger -> (epoch, version) of its state we merged last; wanted: to ask for
+        self.absorbed: dict[str, tuple[int, int]] = {}
+        self._want_state: dict[str, float] = {}  # merger id -> since when we want its state
+        #: hand-overs that arrived inside an iteration, merged after it
+        self.stashed_states: list[tuple[str, bytes]] = []
+        self.handovers, self.heal_seconds = 0, 0.0
 
     # -- designation (the rules live in remmerg.node.designation) -----------------
     @property
@@ -173,9 +181,12 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 log.error("another merger publishes as %r (epoch %d, ours %d): give every "
                           "merger its own --id", t.merger_id, t.epoch, self.epoch)
         if self.active and self.designation.yields_to(t.merger_id):
-            log.warning("merger %s is active too; %s steps down and stands by",
-                        t.merger_id, self.merger_id)
+            log.warning("merger %s is active too; %s steps down and stands by (its state "
+                        "stays on its hand-over queryable)", t.merger_id, self.merger_id)
             self.active = False
+        elif (self.active and t.merger_id != self.merger_id
+              and (t.epoch, t.version) > self.absorbed.get(t.merger_id, (-1, -1))):
+            self._want_state.setdefault(t.merger_id, float("-inf"))
 
     def on_liveliness(self, key: str, what: str) -> str | None:
         """A token appeared or went; returns a robot whose map should be queried."""
@@ -185,6 +196,8 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         role, node_id = parts[3], parts[4]
         if role == "merger":
             self.designation.on_token(node_id, what)
+            if what == "put" and node_id != self.merger_id:
+                self._want_state.setdefault(node_id, float("-inf"))  # it may hold evidence
             return None
         if role != "robot":
             return None
@@ -202,7 +215,11 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         if snap is not None:
             from remmerg.codec.state import unpack_state
 
+            from .handover import inherit
+
             self.engine = unpack_state(snap.engine)
+            self.history_by = inherit(snap) if snap.merger_id != self.merger_id else \
+                dict(snap.extra.get("history_by") or {})
             self.epoch, self.version = snap.epoch + 1, snap.version
             log.info("resumed from %s: epoch %d, version %d, %d hypotheses, %d rejected",
                      self.state_path, self.epoch, self.version, len(self.engine.tree.hypotheses),
@@ -353,7 +370,62 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         """Save the state atomically (engine + epoch + version); keep it as the last good one."""
         from remmerg.codec.state import pack_state
 
-        self.store.save(pack_state(self.engine), self.epoch, self.version)
+        self.store.save(pack_state(self.engine), self.epoch, self.version,
+                        {"history_by": self.history_by})
+
+    # -- partitions: the state hand-over (remmerg.node.handover) -------------------
+    def state_requests(self, now: float, period: float) -> list[str]:
+        """Other mergers whose state to ask for now (at most once per ``period`` s each)."""
+        if not self.active:
+            return []
+        due = [m for m, at in self._want_state.items()
+               if m in self.mergers and now - at >= period]
+        for m in due:
+            del self._want_state[m]  # asked; its next newer tree asks again
+        return due
+
+    def on_state(self, key: str, payload: bytes) -> bytes | None:
+        """Another merger's state: merge it with ours and adopt the result.
+
+        Returns the tree message to publish at once (it holds every map of both
+        sides), or None (not active, nothing new, or malformed: counted, dropped).
+        """
+        from .handover import decode_handover, engine_state, merged_engine
+
+        if not self.active:
+            return None
+        t0 = time.monotonic()
+        try:
+            snap, theirs = decode_handover(payload, self.fleet)
+            if snap.merger_id == self.merger_id:
+                return None
+            mine = engine_state(self.engine, self.merger_id, self.history_by)
+            engine, history_by = merged_engine(mine, theirs,
+                                               {r: m.grid for r, m in self.maps.items()},
+                                               self.merger_id)
+        except WireFormatError as exc:
+            self._bad(key, exc)
+            return None
+        self._want_state.pop(snap.merger_id, None)
+        self.absorbed[snap.merger_id] = (snap.epoch, snap.version)
+        self.engine, self.history_by = engine, history_by
+        for robot, msg in self.maps.items():
+            self.engine.update_map(robot, msg.grid, msg.version)
+        self.epoch = max(self.epoch, snap.epoch) + 1
+        self.version = max(self.version, snap.version, self.max_seen)
+        self._published_body, self._dirty = None, True
+        self.handovers += 1
+        summary = self.engine.summary()
+        self._advance(summary)
+        self.persist()  # the merged state (and the version about to go out) first
+        self.latest = self.tree_message(summary)
+        self.heal_seconds = time.monotonic() - t0
+        log.warning("merged the state of merger %s (epoch %d, version %d): %d maps, %d "
+                    "hypotheses, %d rejected; now epoch %d, version %d", snap.merger_id,
+                    snap.epoch, snap.version, len(self.engine.tree.maps),
+                    len(self.engine.tree.hypotheses), len(self.engine.rejected),
+                    self.epoch, self.version)
+        return self.latest
 
     def status(self) -> dict[str, Any]:
         """What the node reports in its status file."""
@@ -366,7 +438,9 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 "attempts": self.attempts,
                 "mergers": sorted(self.mergers), "map_versions": e.map_versions(),
                 "hypotheses": len(e.tree.hypotheses), "rejected": len(e.rejected),
-                "history_total": e.history.total(), "missing_maps": e.missing_maps()}
+                "history_total": e.history.total(), "missing_maps": e.missing_maps(),
+                "handovers": self.handovers, "absorbed": sorted(self.absorbed),
+                "heal_seconds": round(self.heal_seconds, 4)}
 
 
 def _accepts(fn: Callable[..., Any], name: str) -> bool:

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from remmerg.codec.keys import alive_key, map_key, tree_key
+from remmerg.codec.keys import alive_key, map_key, state_key, tree_key
 
 from .common import NodeUsageError, chunk_arg, run_cli, setup_logging, stop_on_signals
 from .designation import discover, settle
@@ -105,6 +105,12 @@ def _declare(session: Any, node: MergeService, box: Mailbox, cfg: MergeServiceCo
             if query.key_expr.intersects(k):
                 query.reply(k, payload)
 
+    def on_state_query(query: Any) -> None:
+        # the hand-over of a partition's heal: our last persisted state, active or not
+        snap = node.store.snapshot
+        if snap is not None:
+            query.reply(state_key(fleet, node.merger_id), snap)
+
     keep: list[Any] = [session.liveliness().declare_token(alive_key(fleet, "merger",
                                                                      node.merger_id))]
     discover(session, fleet, cfg.discover, on_token=node.on_liveliness, on_tree=node.on_tree)
@@ -113,7 +119,8 @@ def _declare(session: Any, node: MergeService, box: Mailbox, cfg: MergeServiceCo
                    session.liveliness().declare_subscriber(alive_key(fleet), box.on_liveliness,
                                                            history=True),
                    session.declare_queryable(tkey, on_query),
-                   session.declare_queryable(map_key(fleet), on_map_query)]
+                   session.declare_queryable(map_key(fleet), on_map_query),
+                   session.declare_queryable(state_key(fleet, node.merger_id), on_state_query)]
 
 
 def run(cfg: MergeServiceConfig, *, stop: threading.Event | None = None) -> int:
@@ -144,7 +151,7 @@ def run(cfg: MergeServiceConfig, *, stop: threading.Event | None = None) -> int:
     return 0
 
 
-def _drain(session: Any, node: MergeService, box: Mailbox) -> None:
+def _drain(session: Any, node: MergeService, box: Mailbox, pub: Any = None) -> None:
     """Hand the mailbox's liveliness events, trees and maps to the node."""
     samples, events = box.take()
     node.overflow = box.overflow
@@ -155,8 +162,18 @@ def _drain(session: Any, node: MergeService, box: Mailbox) -> None:
     for key, payload in samples:
         if key.endswith("/tree"):
             node.on_tree(key, payload)
+        elif "/state/" in key:
+            node.stashed_states.append((key, payload))  # merged between iterations
         else:
             node.on_map(key, payload)
+    if pub is None:
+        return
+    stashed, node.stashed_states = node.stashed_states, []
+    for key, payload in stashed:
+        tree = node.on_state(key, payload)
+        if tree is not None:  # a heal: publish the merged tree, fetch the maps we lack
+            pub.put(tree)
+            session.get(map_key(node.fleet), handler=box.on_reply, timeout=5.0)
 
 
 def _loop(session: Any, node: MergeService, box: Mailbox, pub: Any, cfg: MergeServiceConfig,
@@ -169,9 +186,11 @@ def _loop(session: Any, node: MergeService, box: Mailbox, pub: Any, cfg: MergeSe
             break
         # new map versions taken in after an iteration: start the next one at once
         box.wait(0.0 if node.fresh_maps else 0.02 if node._dirty and node.active else 0.5)
-        _drain(session, node, box)
+        _drain(session, node, box, pub)
         if node.designation.probe_due(now, cfg.discover):
             session.get(tree_key(node.fleet), handler=box.on_reply, timeout=cfg.discover)
+        for other in node.state_requests(now, cfg.discover):
+            session.get(state_key(node.fleet, other), handler=box.on_reply, timeout=5.0)
         if node.should_activate(now, standby=cfg.standby, quiet=3 * cfg.discover):
             node.activate()
         tree = node.step(time.monotonic())

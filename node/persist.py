@@ -24,6 +24,7 @@ import msgpack
 from remmerg.errors import WireFormatError
 
 __all__ = ["atomic_write", "MergerSnapshot", "save_merger_state", "load_merger_state",
+           "pack_snapshot", "snapshot_from_bytes",
            "MergerStateFile", "RESERVE", "VersionCounter"]
 
 SNAPSHOT_SCHEMA = 1
@@ -67,12 +68,34 @@ class MergerSnapshot:
     extra: dict[str, Any]
 
 
-def save_merger_state(path: str | Path, snap: MergerSnapshot) -> None:
-    """Persist a merger snapshot atomically."""
+def pack_snapshot(snap: MergerSnapshot) -> bytes:
+    """A merger snapshot as msgpack bytes (the state file's content, and the hand-over)."""
     doc = {"schema": SNAPSHOT_SCHEMA, "kind": "merger-state", "fleet": snap.fleet,
            "merger_id": snap.merger_id, "epoch": int(snap.epoch), "version": int(snap.version),
            "engine": snap.engine, "extra": snap.extra}
-    atomic_write(path, msgpack.packb(doc, use_bin_type=True))
+    return msgpack.packb(doc, use_bin_type=True)
+
+
+def save_merger_state(path: str | Path, snap: MergerSnapshot) -> None:
+    """Persist a merger snapshot atomically."""
+    atomic_write(path, pack_snapshot(snap))
+
+
+def snapshot_from_bytes(data: bytes, where: str = "merger state") -> MergerSnapshot:
+    """Decode :func:`pack_snapshot` bytes; ``WireFormatError`` if they are not one."""
+    try:
+        doc = msgpack.unpackb(data, raw=False)
+    except Exception as exc:  # noqa: BLE001 - msgpack raises many types
+        raise WireFormatError(f"{where}: not a merger state ({type(exc).__name__})") from None
+    ok = (isinstance(doc, dict) and doc.get("schema") == SNAPSHOT_SCHEMA
+          and doc.get("kind") == "merger-state" and isinstance(doc.get("engine"), bytes)
+          and all(isinstance(doc.get(k), int) and doc[k] >= 0 for k in ("epoch", "version"))
+          and all(isinstance(doc.get(k), str) for k in ("fleet", "merger_id"))
+          and isinstance(doc.get("extra", {}), dict | None))
+    if not ok:
+        raise WireFormatError(f"{where}: not a merger state of schema {SNAPSHOT_SCHEMA}")
+    return MergerSnapshot(doc["fleet"], doc["merger_id"], doc["epoch"], doc["version"],
+                          doc["engine"], dict(doc.get("extra") or {}))
 
 
 def load_merger_state(path: str | Path) -> MergerSnapshot | None:
@@ -88,18 +111,7 @@ def load_merger_state(path: str | Path) -> MergerSnapshot | None:
         data = path.read_bytes()
     except FileNotFoundError:
         return None
-    try:
-        doc = msgpack.unpackb(data, raw=False)
-    except Exception as exc:  # noqa: BLE001 - msgpack raises many types
-        raise WireFormatError(f"{path}: not a merger state file ({type(exc).__name__})") from None
-    ok = (isinstance(doc, dict) and doc.get("schema") == SNAPSHOT_SCHEMA
-          and doc.get("kind") == "merger-state" and isinstance(doc.get("engine"), bytes)
-          and all(isinstance(doc.get(k), int) and doc[k] >= 0 for k in ("epoch", "version"))
-          and all(isinstance(doc.get(k), str) for k in ("fleet", "merger_id")))
-    if not ok:
-        raise WireFormatError(f"{path}: not a merger state file of schema {SNAPSHOT_SCHEMA}")
-    return MergerSnapshot(doc["fleet"], doc["merger_id"], doc["epoch"], doc["version"],
-                          doc["engine"], dict(doc.get("extra") or {}))
+    return snapshot_from_bytes(data, str(path))
 
 
 class MergerStateFile:
@@ -118,7 +130,14 @@ class MergerStateFile:
         self.path = None if path is None else Path(path)
         self.fleet, self.merger_id = fleet, merger_id
         self.good: bytes | None = None  # packed engine state after the last good iteration
+        self.extra: dict[str, Any] = {}  # saved with it (the merge history per origin)
         self.reserved = 0  # versions up to this one are covered by the file
+        #: the last snapshot written (or found in the file at start), as bytes: what
+        #: the merger hands over to another one; replaced, never mutated (the
+        #: queryable thread reads it)
+        self.snapshot: bytes | None = None
+        if self.path is not None and self.path.is_file():
+            self.snapshot = self.path.read_bytes()
 
     def load(self) -> MergerSnapshot | None:
         """The snapshot in the file (None without a file); it becomes the last good state.
@@ -132,15 +151,20 @@ class MergerStateFile:
         if snap is not None:
             if snap.fleet != self.fleet:
                 raise WireFormatError(f"{self.path}: state of fleet {snap.fleet!r}, not {self.fleet!r}")
-            self.good = snap.engine
+            self.good, self.extra = snap.engine, dict(snap.extra)
         return snap
 
-    def save(self, engine: bytes, epoch: int, version: int) -> None:
+    def save(self, engine: bytes, epoch: int, version: int,
+             extra: dict[str, Any] | None = None) -> None:
         """Keep ``engine`` as the last good state and write it with ``epoch`` and ``version``."""
         self.good = engine
+        if extra is not None:
+            self.extra = dict(extra)
+        data = pack_snapshot(MergerSnapshot(self.fleet, self.merger_id, epoch, version, engine,
+                                            self.extra))
+        self.snapshot = data
         if self.path is not None:
-            save_merger_state(self.path, MergerSnapshot(self.fleet, self.merger_id, epoch,
-                                                        version, engine, {}))
+            atomic_write(self.path, data)
             self.reserved = version
 
     def reserve(self, epoch: int, version: int) -> None:
@@ -149,7 +173,7 @@ class MergerStateFile:
             return
         self.reserved = version + RESERVE
         save_merger_state(self.path, MergerSnapshot(self.fleet, self.merger_id, epoch,
-                                                    self.reserved, self.good, {}))
+                                                    self.reserved, self.good, self.extra))
 
 
 class VersionCounter:

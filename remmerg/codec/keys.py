@@ -5,6 +5,8 @@ Keys (FLEET and ids are single key chunks, see :func:`check_chunk`)::
     remmerg/FLEET/map/ROBOT       map message, latest version (put + queryable)
     remmerg/FLEET/tree            tree message, latest version (put + queryable)
     remmerg/FLEET/alive/ROLE/ID   liveliness tokens (ROLE: robot | merger | viewer)
+    remmerg/FLEET/state/ID        a merger's persisted state (queryable): the hand-over
+                                  when two sides of a partition meet again
 
 The messages published on them are in :mod:`remmerg.codec.wire`.
 """
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["CHUNK", "alive_key", "check_chunk", "map_key", "robot_of_key", "tree_key"]
+__all__ = ["CHUNK", "alive_key", "check_chunk", "map_key", "robot_of_key", "state_key", "tree_key"]
 
 #: One key chunk: a fleet, robot or node id.
 CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
@@ -40,6 +42,12 @@ def map_key(fleet: str, robot: str = "*") -> str:
 def tree_key(fleet: str) -> str:
     """``remmerg/FLEET/tree``."""
     return f"remmerg/{check_chunk(fleet, 'fleet')}/tree"
+
+
+def state_key(fleet: str, merger_id: str = "*") -> str:
+    """``remmerg/FLEET/state/ID``: merger ``ID``'s state hand-over (``*``: any merger)."""
+    mid = merger_id if merger_id == "*" else check_chunk(merger_id, "merger id")
+    return f"remmerg/{check_chunk(fleet, 'fleet')}/state/{mid}"
 
 
 def alive_key(fleet: str, role: str = "*", node_id: str = "*") -> str:
