@@ -439,6 +439,7 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 "mergers": sorted(self.mergers), "map_versions": e.map_versions(),
                 "hypotheses": len(e.tree.hypotheses), "rejected": len(e.rejected),
                 "history_total": e.history.total(), "missing_maps": e.missing_maps(),
+                "deleted": sorted(x.hyp.id for x in e.rejected if x.kind == "deleted"),
                 "handovers": self.handovers, "absorbed": sorted(self.absorbed),
                 "heal_seconds": round(self.heal_seconds, 4)}
 

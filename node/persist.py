@@ -172,8 +172,10 @@ class MergerStateFile:
         if self.path is None or self.good is None or version <= self.reserved:
             return
         self.reserved = version + RESERVE
-        save_merger_state(self.path, MergerSnapshot(self.fleet, self.merger_id, epoch,
-                                                    self.reserved, self.good, self.extra))
+        # the hand-over carries the reserved version too: above every tree published
+        self.snapshot = pack_snapshot(MergerSnapshot(self.fleet, self.merger_id, epoch,
+                                                     self.reserved, self.good, self.extra))
+        atomic_write(self.path, self.snapshot)
 
 
 class VersionCounter:
