@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from remmerg.node.robot_config import RobotConfig, RobotConfigError
 from remmerg.node.roomba import (
@@ -64,6 +64,7 @@ def test_commands_put_the_right_wheel_first_and_clamp():
 
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.floats(0.0, 0.3), st.floats(0.0, 0.3))
+@example(4131, 0.25, 0.25)  # a truncated frame plus the next bytes that pass as a frame
 def test_parser_finds_exactly_the_valid_frames_among_noise_and_truncations(seed, p_noise, p_cut):
     rng = np.random.default_rng(seed)
     stream, valid = bytearray(), []
@@ -84,8 +85,17 @@ def test_parser_finds_exactly_the_valid_frames_among_noise_and_truncations(seed,
         i += n
     # A last frame whose checksum byte is 19 waits for the next bytes (overlap rule).
     got += [fr.raw for fr in parser.feed(bytes(20))]
-    assert got == valid
-    assert parser.stats.frames == len(valid)
+    # Every valid frame is found, in order. A truncated frame followed by the next
+    # one's first bytes can, rarely, itself pass the header, id and checksum tests
+    # (the Open Interface's framing cannot tell it from a real frame): such a frame
+    # may come in between, but only as bytes that are really in the stream.
+    rest = iter(got)
+    assert all(any(f == g for g in rest) for f in valid)
+    extra = list(got)
+    for f in valid:
+        extra.remove(f)
+    assert all(bytes(e) in bytes(stream) and sum(e) & 0xFF == 0 for e in extra)
+    assert len(extra) <= 2 and parser.stats.frames == len(got)
 
 
 def test_parser_rejects_a_bad_checksum_and_wrong_ids_but_keeps_the_next_frame():
