@@ -45,26 +45,23 @@ from collections.abc import Callable, Iterable
 from dataclasses import replace
 from typing import Any
 
-import numpy as np
-
 from ..errors import WireFormatError
 from ..local_merging.acceptance import (
     Verdict,
-    distinct_alternatives,
     judge,
     known_area,
-    pinned,
 )
 from ..local_merging.evalim import EvalResult, PairEvaluator
 from ..local_merging.local_merger import Candidate, LocalMerger, MergeResult, get_merger
 from ..local_merging.refinement import refine
-from ..maps.grid import UNKNOWN, OccupancyGrid
+from ..maps.grid import OccupancyGrid
 from ..maps.render import render_global
 from ..maps.transform import Rigid2D
 from .components import attempt_component, next_component, tiebreak
-from .cycles import Closure, Pending, item_edges, settle
+from .cycles import Pending
 from .engine_params import EngineParams, merge_count
 from .events import Event
+from .settling import keep_alternatives, keep_near_misses, settle_loops
 from .tree import (
     DELETED,
     PROPOSAL,
@@ -411,22 +408,7 @@ class Engine:
 
     def _keep_near_misses(self, left: str, right: str, res: MergeResult, thr: float,
                           rule: Any) -> None:
-        """A best candidate just under the threshold may be the right placement of
-        a map whose overlap is noisy or small; its distinct candidates within
-        ``2 * ambiguity`` of the threshold are kept as loop evidence (a loop that
-        only they close must still pass the threshold where it is accepted)."""
-        if not self.params.settle_cycles or rule.ambiguity <= 0 or res.best is None:
-            return
-        floor = thr - 2 * rule.ambiguity
-        if res.best.score < floor:
-            return
-        dist, angle = rule.rival_cells * self._cell(left), math.radians(rule.rival_degrees)
-        alts = distinct_alternatives([(c.transform, c.score) for c in res.candidates[1:]],
-                                     res.best.transform, res.best.score, floor, dist=dist,
-                                     angle=angle)
-        p = Pending(self.tree.leftmost(left), self.tree.leftmost(right), alts,
-                    self.iteration, "under the threshold").oriented()
-        self._alternatives.setdefault(p.key(), p)
+        keep_near_misses(self, left, right, res, thr, rule)
 
     def _doubted(self, left: str, right: str, floor: float,
                  skipped: Iterable[Candidate] = ()) -> list[tuple[Rigid2D, float, int]]:
@@ -459,103 +441,12 @@ class Engine:
         return min(max(known_area(self._grids[m]) for m in self.tree.leaves(item))
                    for item in (left, right))
 
-    # -- settling refused pairs with the fleet (remmerg.cycles) ---------------------
+    # -- settling refused pairs with the fleet (remmerg.global_merging.settling) --
     def _keep_alternatives(self, left: str, right: str, verdict: Verdict) -> None:
-        """Keep the placements of an ambiguous or thin refusal for :meth:`_settle`
-        (not a degenerate one: slides along one corridor compose into loops)."""
-        if not self.params.settle_cycles or verdict.refusal.startswith("degenerate"):
-            return
-        placements = verdict.alternatives
-        if not placements:
-            return
-        p = Pending(self.tree.leftmost(left), self.tree.leftmost(right), placements,
-                    self.iteration, verdict.refusal.split(":")[0]).oriented()
-        self._alternatives[p.key()] = p
+        keep_alternatives(self, left, right, verdict)
 
     def _settle(self, emit: Callable[[Event], None]) -> None:
-        """Accept the loops that the refused placements close (:func:`remmerg.cycles.settle`);
-        each accepted loop changes the items, so the loops are found again after it."""
-        for _ in range(len(self._alternatives)):
-            owner: dict[str, str] = {}
-            pose: dict[str, Rigid2D] = {}
-            for item in self._top():
-                for m, p in self.tree.map_poses(item).items():
-                    owner[m], pose[m] = item, p
-            self._alternatives = {k: p for k, p in self._alternatives.items()
-                                  if p.left not in owner or owner[p.left] != owner.get(p.right)}
-            edges = item_edges(self._alternatives.values(), owner, pose)
-            if len(edges) < 3:
-                return
-            items = {i for k in edges for i in k}
-            centre = {i: _centre(self._grids[self.tree.leftmost(i)]) for i in items}
-            cell = max(self._cell(i) for i in items)
-            closures = settle(edges, centre, dist=self.params.cycle_cells * cell,
-                              angle=math.radians(self.params.cycle_degrees))
-            if not any(self._accept_closure(c, emit) for c in closures):
-                return
-
-    def _accept_closure(self, c: Closure, emit: Callable[[Event], None]) -> bool:
-        """Accept loop ``c`` as two hypotheses -- its best-scoring pair first, then
-        the third item on the two -- if both placements pass EvaLIM, the
-        degeneracy test and the rejected list on the current maps."""
-        legs = [(c.x, c.y, c.z, c.xy, c.xz), (c.y, c.z, c.x, c.yz, c.xy.inverse()),
-                (c.x, c.z, c.y, c.xz, c.xy)]
-        scored = sorted(legs, key=lambda g: -self._evaluator(g[0], g[1]).evaluate(g[3]).score)
-        return self._accept_legs(*scored[0], c.error, emit)
-
-    def _accept_legs(self, x: str, y: str, z: str, xy: Rigid2D, xz: Rigid2D, error: float,
-                     emit: Callable[[Event], None]) -> bool:
-        """Accept ``y`` placed in ``x`` by ``xy``, then ``z`` placed by ``xz`` (in
-        ``x``'s frame) on the two."""
-        c = Closure(x, y, z, xy, xy.inverse() @ xz, xz, error)
-        left, right = self._orient(c.x, c.y)
-        t1 = c.xy if left == c.x else c.xy.inverse()
-        tz = c.xz if left == c.x else c.xy.inverse() @ c.xz  # z in left's frame
-        thr1 = self.params.threshold_for(self.tree.size(left) + self.tree.size(right))
-        r1 = self._evaluator(left, right).evaluate(t1)
-        if r1.score < thr1 or self._blocked(left, right, t1):
-            return False
-        poses = dict(self.tree.map_poses(left))
-        poses.update({m: t1 @ p for m, p in self.tree.map_poses(right).items()})
-        joined = render_global({m: self._grids[m] for m in poses}, poses)
-        zmap = self.render(c.z)
-        n = self.tree.size(left) + self.tree.size(right)
-        z_left = self.tree.size(c.z) > n
-        a, b, t2 = (zmap, joined, tz.inverse()) if z_left else (joined, zmap, tz)
-        thr2 = self.params.threshold_for(n + self.tree.size(c.z))
-        r2 = self._options.evaluator(a, b).evaluate(t2)
-        rule = self.params.accept_rule(thr2)
-        if r2.score < thr2 or pinned(a, b, t2, rule)[1] or pinned(
-                self.render(left), self.render(right), t1, rule)[1]:
-            return False
-        why = (f"closes a loop with {c.z} (misfit {c.error:.2f} m): the only combination "
-               f"of the refused placements of {c.x}, {c.y}, {c.z} that does")
-        h1 = Hypothesis.make(left, right, t1, r1.score, thr1, cell=self._cell(left),
-                             merger="cycle", versions=self._versions_of(left, right),
-                             created=self.iteration)
-        if self._blocked(*((c.z, h1.id) if z_left else (h1.id, c.z)), t2, h1=h1):
-            return False
-        self.tree.add(h1)
-        l2, r2_ = (c.z, h1.id) if z_left else (h1.id, c.z)
-        h2 = Hypothesis.make(l2, r2_, t2, r2.score, thr2, cell=self._cell(l2), merger="cycle",
-                             versions=self._versions_of(l2, r2_), created=self.iteration)
-        self.tree.add(h2)
-        for h in (h1, h2):
-            self._judged[h.id] = self._known(h)
-            emit(self._event("accept", left=h.left, right=h.right, hypothesis=h.id,
-                             transform=h.transform, score=h.score, threshold=h.threshold,
-                             merger=h.merger, reason=f"{why}; score {h.score:.3f} >= "
-                                                      f"{h.threshold:.3f}"))
-        self._support[h1.id], self._support[h2.id] = h2.id, h1.id
-        return True
-
-    def _blocked(self, left: str, right: str, t: Rigid2D, h1: Hypothesis | None = None) -> bool:
-        """Whether a *deleted* rejected entry (evidence against) lies at ``t``."""
-        if h1 is not None and h1.id in (left, right):
-            return False  # a pair with a hypothesis not yet made has no entries
-        dist, angle = self._tolerance(left)
-        e = self.rejected.blocks(left, right, t, dist=dist, angle=angle)
-        return e is not None and e.kind == DELETED
+        settle_loops(self, emit)
 
     def _tolerance(self, item: str) -> tuple[float, float]:
         return self.params.reject_cells * self._cell(item), math.radians(self.params.reject_degrees)
@@ -673,14 +564,6 @@ class Engine:
         if set(eng.tree.maps) != set(eng._versions):
             raise WireFormatError("malformed engine state: tree maps and map versions differ")
         return eng
-
-
-def _centre(grid: OccupancyGrid) -> np.ndarray:
-    """The centroid of ``grid``'s known cells in its world frame."""
-    rows, cols = np.nonzero(grid.states() != UNKNOWN)
-    if rows.size == 0:
-        return np.zeros(2)
-    return np.asarray(grid.lattice.cell_to_world(rows.mean(), cols.mean()), float)
 
 
 def events_text(events: Iterable[Event]) -> str:

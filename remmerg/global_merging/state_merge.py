@@ -140,7 +140,8 @@ def _build_tree(maps: list[str], hyps: dict[str, dict[str, Any]], scores: Mappin
     keep both components, with the reason) -- see the module doc."""
     height = _heights(hyps)
     order = sorted(hyps, key=lambda h: (height[h], -scores[h], h))
-    items, parent = set(maps), {}
+    items: set[str] = set(maps)
+    parent: dict[str, str] = {}
     kept: list[dict[str, Any]] = []
     lost: list[tuple[dict[str, Any], str]] = []
     for hid in order:

@@ -79,7 +79,7 @@ class WallIcp:
             np.where(occ_a, 0, 1).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
         rows, cols = np.nonzero(occ_a)
         lut = np.zeros((int(labels.max()) + 1, 2), np.float64)
-        lut[labels[rows, cols]] = np.stack([cols, rows], axis=1)
+        lut[np.asarray(labels, np.int64)[rows, cols]] = np.stack([cols, rows], axis=1)
         self.dist, self.labels, self.lut = dist, labels, lut
         self.to_a = np.linalg.inv(va.pixel_to_world())
         rb, cb = np.nonzero(vb.states == OCCUPIED)

@@ -93,6 +93,7 @@ class World:
             _, labels = cv2.distanceTransformWithLabels(
                 free, cv2.DIST_L2, cv2.DIST_MASK_5, labelType=cv2.DIST_LABEL_PIXEL)
             lut = np.zeros(int(labels.max()) + 1, np.int64)
+            labels = np.asarray(labels, np.int64)
             lut[labels[self.wall]] = np.flatnonzero(self.wall.reshape(-1))
             self._nearest = lut[labels]
         else:
