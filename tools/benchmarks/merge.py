@@ -353,9 +353,11 @@ def _timed_iterate(eng: Engine, maps: dict[str, OccupancyGrid] | None = None,
     (log-odds times ``scale``, as version ``version``) when given."""
     for name, g in (maps or {}).items():
         eng.update_map(name, g if scale == 1.0 else g.with_logodds(g.logodds * scale), version)
-    t0 = time.perf_counter()
+    # CPU seconds of this process (all its threads): on a shared machine the
+    # wall clock carries other jobs' time.
+    t0 = time.process_time()
     events = eng.iterate()
-    return time.perf_counter() - t0, events
+    return time.process_time() - t0, events
 
 
 def speed(args: argparse.Namespace) -> dict[str, float]:
@@ -538,7 +540,7 @@ def main(argv: list[str] | None = None) -> int:
         print_quality(rows)
     sp = {} if args.skip_speed else speed(args)
     if sp:
-        print("\n| 16 robots, 1000 x 1000 cells each | seconds |\n|---|---|")
+        print("\n| 16 robots, 1000 x 1000 cells each | CPU seconds |\n|---|---|")
         print(f"| iteration re-evaluating a full tree (15 hypotheses, {sp['kept']} held) after "
               f"every map changed | {sp['reevaluate_15_s']:.2f} |")
         print(f"| iteration with nothing changed | {sp['idle_s']:.4f} |")
