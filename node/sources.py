@@ -140,7 +140,7 @@ def _bag_stages(paths: list[Path], topic: str | None) -> tuple[str, list[Occupan
 
 def load_world(spec: str) -> OccupancyGrid:
     """A world grid: a map YAML path, or ``generated[:SEED]`` for generated rooms."""
-    from remmerg.robot_side.sim import generate_rooms
+    from remmerg.robot_side.world import generate_rooms
 
     if spec.startswith("generated"):
         _, _, seed = spec.partition(":")
@@ -163,7 +163,8 @@ class SimSource(MapSource):
     def __init__(self, world: str, *, index: int = 0, count: int = 1, fleet_seed: int = 0,
                  speed: float = 4.0, step: float = 0.05, sensor: str = "range",
                  spread: float | None = None) -> None:
-        from remmerg.robot_side.sim import SimRobot, World, start_poses
+        from remmerg.robot_side.sim import SimRobot
+        from remmerg.robot_side.world import World, start_poses
 
         if not 0 <= index < count:
             raise ValueError(f"robot index {index} outside 0..{count - 1}")
@@ -207,8 +208,9 @@ class RoombaSource(MapSource):
     def __init__(self, url: str, *, config: Any = None, resolution: float = 0.1,
                  seed: int = 0, drive: bool = True, localizer: Any = None,
                  roomba: Any = None) -> None:
+        from remmerg.robot_side.explorer import Explorer, ExplorerParams
         from remmerg.robot_side.mapping import FilterParams, Mapper
-        from remmerg.robot_side.sim import Explorer, ExplorerParams, RobotGeometry
+        from remmerg.robot_side.sim import RobotGeometry
 
         from .roomba import Roomba
 

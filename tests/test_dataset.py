@@ -18,7 +18,7 @@ from remmerg.errors import MapFormatError
 from remmerg.local_merging.evalim import evalim
 from remmerg.maps.mapio import write_map
 from remmerg.maps.transform import Rigid2D
-from remmerg.robot_side.sim import generate_rooms
+from remmerg.robot_side.world import generate_rooms
 
 
 @pytest.fixture(scope="module")

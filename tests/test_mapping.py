@@ -17,7 +17,7 @@ from remmerg.robot_side.mapping import (
     apply_occupied,
     disc_offsets,
 )
-from remmerg.robot_side.sim import World
+from remmerg.robot_side.world import World
 
 
 def logit(p: float) -> float:

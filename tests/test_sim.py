@@ -11,16 +11,8 @@ from remmerg.errors import MapFormatError
 from remmerg.local_merging.evalim import evalim
 from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from remmerg.maps.transform import Rigid2D
-from remmerg.robot_side.sim import (
-    DiffDrive,
-    OdometryNoise,
-    RangeSensor,
-    RobotGeometry,
-    SimRobot,
-    World,
-    generate_rooms,
-    start_poses,
-)
+from remmerg.robot_side.sim import DiffDrive, OdometryNoise, RangeSensor, RobotGeometry, SimRobot
+from remmerg.robot_side.world import World, generate_rooms, start_poses
 
 
 def room(size: float = 4.0, res: float = 0.05, origin: Rigid2D | None = None) -> OccupancyGrid:

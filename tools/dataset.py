@@ -34,14 +34,8 @@ from remmerg.errors import MapFormatError
 from remmerg.maps.grid import OccupancyGrid
 from remmerg.maps.mapio import read_map, write_map
 from remmerg.maps.transform import Rigid2D
-from remmerg.robot_side.sim import (
-    OdometryNoise,
-    RangeSensor,
-    SimRobot,
-    World,
-    generate_rooms,
-    start_poses,
-)
+from remmerg.robot_side.sim import OdometryNoise, RangeSensor, SimRobot
+from remmerg.robot_side.world import World, generate_rooms, start_poses
 
 from .common import (
     ArgumentParser,

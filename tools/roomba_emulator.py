@@ -5,7 +5,7 @@ one JSON line ``{"port": "/dev/pts/N", "pid": PID}`` on stdout, and then behaves
 like a Roomba on that port: it parses OI commands (Start, Safe, Full, Drive,
 Drive Direct, Sensors, Query List, Stream, Pause/Resume, Stop), moves a disc
 robot by differential-drive physics in a world (a ROS map file, or a generated
-rectangular room) with :mod:`remmerg.robot_side.sim`'s collision model, and streams the
+rectangular room) with :mod:`remmerg.robot_side.world`'s collision model, and streams the
 requested packets every 15 ms (bumps where the world has walls, light bumpers,
 encoder counts that roll over, OI mode). A simulated wheel drop (``SIGUSR1``, or
 ``--wheel-drop-at``) sends a robot in Safe mode to Passive, as a real one does.
@@ -47,7 +47,8 @@ from remmerg.tools.common import ArgumentParser, UsageError, cli_entry
 
 from remmerg.maps.grid import FREE, OCCUPIED, OccupancyGrid
 from remmerg.maps.transform import Rigid2D
-from remmerg.robot_side.sim import DiffDrive, RobotGeometry, World
+from remmerg.robot_side.sim import DiffDrive, RobotGeometry
+from remmerg.robot_side.world import World
 
 __all__ = ["EmulatorConfig", "RoombaModel", "CommandParser", "run", "main", "make_room"]
 

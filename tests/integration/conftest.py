@@ -107,7 +107,7 @@ def _world_states() -> np.ndarray:
     """A real floor plan at 0.1 m (freiburg_101 from ../shared/maps), cropped to its known
     part; a generated building when the shared maps are not next to the repository."""
     from remmerg.maps.mapio import read_map
-    from remmerg.robot_side.sim import generate_rooms
+    from remmerg.robot_side.world import generate_rooms
 
     if not SHARED_WORLD.is_file():
         # 2 x 4 rooms with 5 boxes each: distinct enough that the engine's ambiguity

@@ -28,14 +28,8 @@ from remmerg.maps.grid import FREE, OCCUPIED, OccupancyGrid, warp_grid
 from remmerg.maps.mapio import read_map
 from remmerg.maps.transform import Rigid2D
 from remmerg.robot_side.mapping import FilterParams
-from remmerg.robot_side.sim import (
-    OdometryNoise,
-    RangeSensor,
-    SimRobot,
-    World,
-    generate_rooms,
-    start_poses,
-)
+from remmerg.robot_side.sim import OdometryNoise, RangeSensor, SimRobot
+from remmerg.robot_side.world import World, generate_rooms, start_poses
 
 from ..dataset import make_fleet
 
