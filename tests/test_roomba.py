@@ -17,14 +17,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from remmerg.node.robot_config import RobotConfig, RobotConfigError
-from remmerg.node.roomba import (
+from remmerg.node.roomba import ModeSupervisor, Odometry, Roomba, RoombaDisconnected, RoombaTimeout
+from remmerg.node.roomba_oi import (
     STREAM_PACKETS,
-    ModeSupervisor,
-    Odometry,
     OIMode,
-    Roomba,
-    RoombaDisconnected,
-    RoombaTimeout,
     SensorFrame,
     StreamParser,
     counts_delta,

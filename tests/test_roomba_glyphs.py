@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from remmerg.node.camera import CameraSpecError, GlyphLocalizer, ImageDirectory
 from remmerg.node.robot_config import RobotConfig
-from remmerg.node.roomba import SensorFrame
+from remmerg.node.roomba_oi import SensorFrame
 from remmerg.node.sources import RoombaSource
 
 from remmerg.maps.transform import Rigid2D

@@ -42,7 +42,7 @@ from typing import IO, Any
 import cv2
 import numpy as np
 from remmerg.node.robot_config import RobotConfig
-from remmerg.node.roomba import PACKET_SIZES, OIMode, Opcode, encode_frame
+from remmerg.node.roomba_oi import PACKET_SIZES, OIMode, Opcode, encode_frame
 from remmerg.tools.common import ArgumentParser, UsageError, cli_entry
 
 from remmerg.maps.grid import FREE, OCCUPIED, OccupancyGrid
