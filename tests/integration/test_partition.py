@@ -20,6 +20,11 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
 FLEET = "split"
 
+#: Deadline of each step (a merge, a deletion, a heal): a few seconds on an idle
+#: machine, but each step waits for local merges of its merger process, which a
+#: 2-core machine running other jobs can slow several times over.
+STEP_S = 150
+
 
 def _listening(port: int) -> bool:
     with socket.socket() as s:
@@ -122,13 +127,13 @@ def _each_half_merges_and_rejects(split: Split) -> dict[str, list[str]]:
     _st(split, "m-a", lambda s: s["active"] and s["mergers"] == [], 30, "m-a to see m-b gone")
     deleted = {}
     for m, robot, i in (("m-a", "a1", 1), ("m-b", "b1", 3)):
-        _st(split, m, lambda s: s["hypotheses"] >= 1, 60, f"{m} to merge its half")
+        _st(split, m, lambda s: s["hypotheses"] >= 1, STEP_S, f"{m} to merge its half")
         before = set(split.status(m)["deleted"])
         half = "A" if m == "m-a" else "B"
         split.procs[robot].stop(signal.SIGKILL)
         jumped = _shifted(split.maps[i], split.tmp / f"{robot}-{split.links}.yaml", 40 + 10 * split.links)
         split.robot(robot, half, jumped)
-        deleted[m] = _st(split, m, lambda s, b=before: set(s["deleted"]) - b, 60,
+        deleted[m] = _st(split, m, lambda s, b=before: set(s["deleted"]) - b, STEP_S,
                          f"{m} to delete a merge contradicted by {robot}'s jump")["deleted"]
     return deleted
 
@@ -144,7 +149,7 @@ def test_two_halves_merge_apart_and_their_trees_merge_on_heal(split: Split):
         split.merger("m-b", "B", "--standby")  # e.g. a robot that can run a merger
         for name, half, i in (("a0", "A", 0), ("a1", "A", 1), ("b0", "B", 2), ("b1", "B", 3)):
             split.robot(name, half, split.maps[i])
-        _st(split, "m-a", lambda s: s["active"] and len(s["map_versions"]) == 4, 60,
+        _st(split, "m-a", lambda s: s["active"] and len(s["map_versions"]) == 4, STEP_S,
             "m-a to hold all four maps")
         _st(split, "m-b", lambda s: not s["active"] and s["mergers"] == ["m-a"], 30, "m-b to stand by")
         deleted = _each_half_merges_and_rejects(split)
@@ -153,7 +158,7 @@ def test_two_halves_merge_apart_and_their_trees_merge_on_heal(split: Split):
         split.link()  # heal
         a = _st(split, "m-a", lambda s: s["handovers"] >= 1 and s["active"]
                 and set(deleted["m-a"]) | set(deleted["m-b"]) <= set(s["deleted"])
-                and {"a0", "a1", "b0", "b1"} <= set(s["map_versions"]), 60,
+                and {"a0", "a1", "b0", "b1"} <= set(s["map_versions"]), STEP_S,
                 "m-a to adopt both halves' states")
         b = _st(split, "m-b", lambda s: not s["active"], 30, "m-b to step down")
         assert all(a["map_versions"][m] >= v for m, v in b["map_versions"].items())  # none back
@@ -187,7 +192,7 @@ def test_a_merger_killed_during_the_heal_loses_nothing_it_persisted(split: Split
         split.merger("m-a", "A")  # back, with its state file: it stands by and hands over
         s = _st(split, "m-b", lambda s: s["active"] and "m-a" in s["absorbed"]
                 and set(deleted["m-a"]) | set(deleted["m-b"]) <= set(s["deleted"])
-                and {"a0", "a1", "b0", "b1"} <= set(s["map_versions"]), 60,
+                and {"a0", "a1", "b0", "b1"} <= set(s["map_versions"]), STEP_S,
                 "m-b to merge m-a's persisted state")
         assert not split.status("m-a")["active"] and s["active"]
     except AssertionError:
