@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from remmerg.tools.benchmarks.merge import largest_connected
+from remmerg.tools.judging import largest_connected
 
 
 def test_a_wrong_link_does_not_join_its_sides():

@@ -322,6 +322,14 @@ class HoughMerger(LocalMerger):
     def __init__(self, params: HoughParams | None = None) -> None:
         self.params = params or HoughParams()
 
+    def proposal_key(self, options: MergeOptions) -> tuple[object, ...]:
+        """The threshold plays no part in the search, and ``hset`` only through the
+        number of poses scored, ``max(evaluated, hset + 4)``: hset 8 and 16 search
+        alike (the base class then keeps the best ``hset``)."""
+        return ("hough", self.params, max(self.params.evaluated, options.hset + 4),
+                options.d_max, options.w_occ, options.min_overlap,
+                options.min_overlap_fraction, options.seed, options.time_budget)
+
     def _propose(self, a: OccupancyGrid, b: OccupancyGrid,
                  options: MergeOptions) -> list[Candidate] | MergeResult:
         start = time.perf_counter()

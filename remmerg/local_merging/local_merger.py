@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 from ..errors import MapFormatError
 from ..maps.grid import OccupancyGrid
@@ -188,6 +188,16 @@ class LocalMerger(ABC):
             why = "every candidate was rejected before" if skipped else "no candidate found"
             return MergeResult((), why, self.name, stats, hidden)
         return MergeResult(tuple(kept), "", self.name, stats, hidden)
+
+    def proposal_key(self, options: MergeOptions) -> tuple[object, ...]:
+        """What :meth:`_propose`'s output depends on besides the two maps.
+
+        Two option sets with equal keys give equal raw proposals for the same maps
+        (the rejected list is applied afterwards, by :meth:`propose`), so a cache
+        (:class:`remmerg.local_merging.memo.MemoMerger`) may share them. The base
+        says every option matters; a merger that ignores some says so.
+        """
+        return (self.name, *(getattr(options, f.name) for f in fields(options)))
 
     @abstractmethod
     def _propose(self, a: OccupancyGrid, b: OccupancyGrid,

@@ -33,11 +33,12 @@ from typing import Any
 
 import numpy as np
 from remmerg.tools.common import shared_maps
+from remmerg.tools.judging import Judge, centroid, error, largest_connected
 
 from remmerg.global_merging.engine import Engine, EngineParams
 from remmerg.global_merging.tree import Hypothesis
 from remmerg.local_merging.local_merger import available_mergers
-from remmerg.maps.grid import UNKNOWN, Lattice, OccupancyGrid, warp_array
+from remmerg.maps.grid import Lattice, OccupancyGrid, warp_array
 from remmerg.maps.mapio import read_map
 from remmerg.maps.transform import Rigid2D
 
@@ -99,56 +100,6 @@ class FleetResult:
     def incorrect_pct(self) -> float:
         return 100.0 * self.incorrect / self.final_hyps if self.final_hyps else 0.0
 
-
-def centroid(grid: OccupancyGrid) -> np.ndarray:
-    rows, cols = np.nonzero(grid.states() != UNKNOWN)
-    if rows.size == 0:
-        return np.zeros(2)
-    return grid.lattice.cell_to_world(rows.mean(), cols.mean())
-
-
-def error(t: Rigid2D, truth: Rigid2D, at: np.ndarray, res: float) -> tuple[float, float]:
-    """(displacement at ``at`` in cells, yaw difference in degrees)."""
-    d = float(np.linalg.norm(t.apply(at) - truth.apply(at))) / res
-    return d, math.degrees(abs(math.remainder(t.yaw - truth.yaw, 2 * math.pi)))
-
-
-class Judge:
-    """Correctness of hypotheses against a fleet's truth."""
-
-    def __init__(self, fleet: Any, tol_cells: float, tol_deg: float) -> None:
-        self.truth = fleet.truth
-        self.centre = {n: centroid(g) for n, g in fleet.maps.items()}
-        self.res = {n: g.resolution for n, g in fleet.maps.items()}
-        self.tol = (tol_cells, tol_deg)
-
-    def error(self, left_map: str, right_map: str, t: Rigid2D) -> tuple[float, float]:
-        true = self.truth[left_map].inverse() @ self.truth[right_map]
-        return error(t, true, self.centre[right_map], self.res[right_map])
-
-    def wrong(self, left_map: str, right_map: str, t: Rigid2D, *, gross: bool = False) -> bool:
-        d, a = self.error(left_map, right_map, t)
-        lim = (20.0, 10.0) if gross else self.tol
-        return d > lim[0] or a > lim[1]
-
-
-def largest_connected(names: list[str], right_links: list[tuple[str, str]]) -> int:
-    """Largest set of ``names`` connected by ``right_links``: e.g. maps joined through
-    hypotheses that are not gross-wrong (each links its two sides' leftmost maps,
-    whose frames its transform relates)."""
-    parent = {n: n for n in names}
-
-    def find(n: str) -> str:
-        while parent[n] != n:
-            n = parent[n]
-        return n
-
-    for a, b in right_links:
-        parent[find(a)] = find(b)
-    sizes: dict[str, int] = {}
-    for n in names:
-        sizes[find(n)] = sizes.get(find(n), 0) + 1
-    return max(sizes.values()) if sizes else 0
 
 
 def oracle_largest(fleet: Any, params: EngineParams) -> int:
