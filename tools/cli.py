@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("remmerg.tools.cmd_eval", "EvaLIM score of one given transform between two maps"),
     "pair": ("remmerg.tools.cmd_pair", "local map merging of two maps (Hough spectrum + EvaLIM)"),
     "merge": ("remmerg.tools.cmd_merge", "offline global map merging (ReMMerg) over a fleet's maps"),
+    "experiments": ("remmerg.tools.cmd_experiments", "the thesis's parameter sweep and hypothesis-set analysis over fleets"),
     "sim": ("remmerg.tools.sim", "fleet simulator: N robots explore a world and map it"),
     "dataset": ("remmerg.tools.dataset", "make test fleets (maps + ground truth) from a real map"),
     "demo": ("remmerg.tools.demo", "the whole distributed system on loopback, with the viewer"),
