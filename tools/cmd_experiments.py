@@ -44,6 +44,8 @@ from .experiments import (
 
 PROG = "remmerg experiments"
 ALL_MEASURES = ("largest", "incorrect", "rejected", "early_kept")
+#: --rules: name -> the grid's variant.
+RULES = {"project": "", "thesis": "thesis-rule"}
 T = TypeVar("T")
 
 
@@ -97,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", default=",".join(VARIANTS), metavar="LIST",
                    help="comparisons at d_max 2, 0.95, hset 16 (or the grid's first "
                         f"configuration): {', '.join(VARIANTS)}; 'none' for none (default all)")
+    p.add_argument("--rules", default="project,thesis", metavar="LIST",
+                   help="acceptance rules the grid is run with: project (EngineParams' "
+                        "defaults; results.csv) and thesis (the bare threshold rule; "
+                        "results_thesis_rule.csv) (default both)")
     p.add_argument("--no-analysis", action="store_true",
                    help="skip the full-hypothesis-set analysis (5.3.1-5.3.3)")
     p.add_argument("--measures", default=None, metavar="LIST",
@@ -146,6 +152,7 @@ def parse_config(argv: list[str] | None) -> ExperimentsConfig:
     measures = ALL_MEASURES if a.measures is None else parse_list(
         a.measures, "--measures", str, lambda v: v in ALL_MEASURES,
         f"one of {', '.join(ALL_MEASURES)}")
+    rules = parse_list(a.rules, "--rules", str, lambda v: v in RULES, "project or thesis")
     check_out_dir(a.out)
     fleets = [load_fleet_input(p) for p in a.fleets]
     names = [f.name for f in fleets]
@@ -158,15 +165,18 @@ def parse_config(argv: list[str] | None) -> ExperimentsConfig:
             raise UsageError(f"{bare.path}: no truth.json, which --measures incorrect needs")
     for f in fleets:
         check_maps(f)
-    return ExperimentsConfig(tuple(fleets), a.out, tuple(thesis_grid(dmax, thr, hset, a.merger)),
+    grid = [c for r in rules for c in thesis_grid(dmax, thr, hset, a.merger, RULES[r])]
+    return ExperimentsConfig(tuple(fleets), a.out, tuple(grid),
                              a.steps, a.jobs, compare, not a.no_analysis, measures, a.json,
                              a.quiet, "remmerg experiments " + shlex.join(argv or sys.argv[1:]))
 
 
 def chosen_config(grid: tuple[Config, ...]) -> Config:
-    """The thesis's chosen parameters if the grid has them, else its first configuration."""
+    """The thesis's chosen parameters if the grid has them, else its first configuration
+    (with the project's rule when the grid runs it)."""
     d, t, h = CHOSEN
-    return next((c for c in grid if (c.d_max, c.threshold, c.hset) == (d, t, h)), grid[0])
+    pick = [c for c in grid if c.variant == grid[0].variant]
+    return next((c for c in pick if (c.d_max, c.threshold, c.hset) == (d, t, h)), pick[0])
 
 
 def plan(config: ExperimentsConfig) -> list[Job]:
@@ -178,15 +188,15 @@ def plan(config: ExperimentsConfig) -> list[Job]:
         for d in sorted({c.d_max for c in config.grid}):
             cfgs = [c for c in config.grid if c.d_max == d]
             if d == chosen.d_max:
-                cfgs += [Config(chosen.d_max, chosen.threshold, chosen.hset, v, chosen.merger)
-                         for v in config.compare if "merger" not in VARIANTS[v]]
+                cfgs += [Config(chosen.d_max, chosen.threshold, chosen.hset, v, chosen.merger,
+                                "compare") for v in config.compare if "merger" not in VARIANTS[v]]
             jobs.append(Job(fleet, cfgs, config.steps, config.out,
                             chosen if d == chosen.d_max and config.analyse else None))
         for v in config.compare:
             merger = VARIANTS[v].get("merger")
             if merger is not None and merger != chosen.merger:
                 jobs.append(Job(fleet, [Config(chosen.d_max, chosen.threshold, chosen.hset, v,
-                                               merger)], config.steps, config.out))
+                                               merger, "compare")], config.steps, config.out))
     # Large fleets and the comparisons' mergers first: the pool ends together.
     return sorted(jobs, key=lambda j: -len(j.fleet.robots) * len(j.configs))
 
@@ -236,10 +246,14 @@ def run(config: ExperimentsConfig) -> dict[str, Any]:
     order = {c: i for i, c in enumerate(config.grid)}
     every = [r for res in results for r in res.rows]
     _blank(every, config.measures)
-    rows = sorted((r for r in every if not r.variant),
-                  key=lambda r: (r.fleet, order.get(Config(r.dmax, r.threshold, r.hset,
-                                                           merger=r.merger), 0)))
-    comps = sorted((r for r in every if r.variant), key=lambda r: (r.fleet, r.variant))
+    def key(r: Row) -> tuple[str, int]:
+        return r.fleet, order.get(Config(r.dmax, r.threshold, r.hset, r.variant, r.merger), 0)
+
+    grids = {rule: sorted((r for r in every if r.role == "grid" and r.variant == v), key=key)
+             for rule, v in RULES.items()}
+    grids = {k: v for k, v in grids.items() if v}
+    rows = grids.get("project", [])
+    comps = sorted((r for r in every if r.role == "compare"), key=lambda r: (r.fleet, r.variant))
     analyses = sorted((res.analysis for res in results if res.analysis), key=lambda a: a["fleet"])
     chosen = chosen_config(config.grid)
     meta = {"command": config.command, "wall_seconds": wall, "jobs": config.jobs,
@@ -247,14 +261,18 @@ def run(config: ExperimentsConfig) -> dict[str, Any]:
             "cached_merges": sum(r.cached_merges for r in every),
             "chosen": (chosen.d_max, chosen.threshold, chosen.hset)}
     write_csv(rows, config.out / "results.csv")
+    if "thesis" in grids:
+        write_csv(grids["thesis"], config.out / "results_thesis_rule.csv")
     write_csv(comps, config.out / "comparisons.csv")
     (config.out / "analysis.json").write_text(json.dumps(analyses, indent=1) + "\n")
-    write_plots(rows, config.out)
-    (config.out / "tables.md").write_text(tables_md(rows, comps, analyses, meta) + "\n")
+    for rule, rs in grids.items():
+        write_plots(rs, config.out, "" if rule == "project" else "thesis_rule_")
+    (config.out / "tables.md").write_text(tables_md(grids, comps, analyses, meta) + "\n")
     if not config.quiet:
-        print(f"{PROG}: {len(rows)} runs + {len(comps)} comparisons over {len(config.fleets)} "
+        print(f"{PROG}: {sum(map(len, grids.values()))} runs + {len(comps)} comparisons over {len(config.fleets)} "
               f"fleets in {wall:.0f} s; wrote {config.out}", file=sys.stderr)
     return {"rows": [r.as_dict() for r in rows], "comparisons": [r.as_dict() for r in comps],
+            "thesis_rule_rows": [r.as_dict() for r in grids.get("thesis", [])],
             "seconds": wall, "local_merges": meta["local_merges"],
             "cached_merges": meta["cached_merges"]}
 

@@ -91,6 +91,8 @@ class Config:
     hset: int
     variant: str = ""
     merger: str = "hough"
+    #: "grid" (a run of the sweep) or "compare" (a comparison at the chosen parameters).
+    role: str = "grid"
 
     def params(self) -> EngineParams:
         over = known_overrides(VARIANTS.get(self.variant, {}))
@@ -100,9 +102,10 @@ class Config:
 
 
 def thesis_grid(d_max: Sequence[int] = THESIS_DMAX, thresholds: Sequence[float] = THESIS_THRESHOLDS,
-                hset: Sequence[int] = THESIS_HSET, merger: str = "hough") -> list[Config]:
+                hset: Sequence[int] = THESIS_HSET, merger: str = "hough",
+                variant: str = "") -> list[Config]:
     """Every combination, d_max slowest (the thesis's table layout)."""
-    return [Config(d, t, h, merger=merger) for d in d_max for t in thresholds for h in hset]
+    return [Config(d, t, h, variant, merger) for d in d_max for t in thresholds for h in hset]
 
 
 @dataclass(frozen=True)
@@ -166,6 +169,7 @@ class Row:
     seconds: float
     variant: str = ""
     merger: str = "hough"
+    role: str = "grid"
     largest: int = 0
     accepted: int = 0
     rejected: int = 0
@@ -255,7 +259,7 @@ def run_config(fleet: FleetInput, stages: dict[str, list[OccupancyGrid]], cfg: C
     m = measures(log, n_stages - 1, eng.summary(), len(stages), judge)
     row = Row(fleet.name, cfg.d_max, cfg.threshold, cfg.hset, len(stages),
               m["largest_pct"], m["incorrect_pct"], m["rejected_pct"], m["early_kept_pct"],
-              seconds, cfg.variant, cfg.merger, m["largest"], m["accepted"], m["rejected"],
+              seconds, cfg.variant, cfg.merger, cfg.role, m["largest"], m["accepted"], m["rejected"],
               m["early_kept"], m["final_hypotheses"], m["incorrect"], m["inexact_pct"],
               getattr(merger, "misses", 0) - miss0, getattr(merger, "hits", 0) - hits0)
     return RunResult(row, eng)
@@ -301,9 +305,11 @@ def run_job(job: Job) -> JobResult:
         if params in done:  # the same engine parameters: the same run
             first = done[params]
             out.rows.append(replace(first, threshold=cfg.threshold, hset=cfg.hset, dmax=cfg.d_max,
-                                    variant=cfg.variant, merger=cfg.merger, seconds=0.0,
+                                    variant=cfg.variant, merger=cfg.merger, role=cfg.role,
+                                    seconds=0.0,
                                     local_merges=0, cached_merges=0,
-                                    same_as=first.variant or "grid"))
+                                    same_as=f"{first.role} {first.variant or 'project rule'} "
+                                            f"{first.dmax}/{first.threshold:g}/{first.hset}"))
             continue
         memo = memos.setdefault(params.merger, MemoMerger(get_merger(params.merger)))
         res = run_config(job.fleet, stages, cfg, job.steps, memo, judge)

@@ -20,7 +20,7 @@ from .experiments import CHOSEN, Row
 
 #: Columns of results.csv: the contract's first, then ours.
 COLUMNS = ["fleet", "dmax", "threshold", "hset", "maps", "largest_pct", "incorrect_pct",
-           "rejected_pct", "early_kept_pct", "seconds", "variant", "merger", "largest",
+           "rejected_pct", "early_kept_pct", "seconds", "variant", "merger", "role", "largest",
            "accepted", "rejected", "early_kept", "final_hypotheses", "incorrect", "inexact_pct",
            "local_merges", "cached_merges", "same_as"]
 
@@ -232,33 +232,40 @@ def heatmap(rows: Sequence[Row], measure: str, path: Path, title: str,
     cv2.imwrite(str(path), img)
 
 
-def write_plots(rows: Sequence[Row], out: Path) -> list[str]:
+def write_plots(rows: Sequence[Row], out: Path, prefix: str = "") -> list[str]:
     names = []
     for m, (tab, what) in MEASURES.items():
         if all(getattr(r, m) is None for r in rows):
             continue
-        name = f"heat_{m}.png"
+        name = f"heat_{prefix}{m}.png"
         heatmap(rows, m, out / name, f"{what}" + (f" (thesis table {tab})" if tab else ""),
                 None if m == "seconds" else 100.0)
         names.append(name)
     return names
 
 
-def tables_md(rows: Sequence[Row], comparisons: Sequence[Row], analyses: Sequence[dict[str, Any]],
-              meta: dict[str, Any]) -> str:
+def tables_md(grids: dict[str, Sequence[Row]], comparisons: Sequence[Row],
+              analyses: Sequence[dict[str, Any]], meta: dict[str, Any]) -> str:
     """The whole report: sweep tables beside the thesis's, comparisons, analyses."""
-    fleets = sorted({r.fleet for r in rows})
-    out = [f"# remmerg experiments: {len(fleets)} fleets, {len(rows)} runs", "",
+    every = [r for rs in grids.values() for r in rs]
+    fleets = sorted({r.fleet for r in every})
+    rows = grids.get("project") or next(iter(grids.values()), [])
+    out = [f"# remmerg experiments: {len(fleets)} fleets, {len(every)} runs of the grid, "
+           f"{len(comparisons)} comparisons", "",
            f"Command: `{meta.get('command', '')}`", "",
            f"Fleets: {', '.join(fleets)}. Wall time {meta.get('wall_seconds', 0):.0f} s "
            f"with {meta.get('jobs', 1)} processes; local merges made "
            f"{meta.get('local_merges', 0)}, served from the shared cache "
            f"{meta.get('cached_merges', 0)}.", ""]
+    label = {"project": "the project's acceptance rule (EngineParams' defaults)",
+             "thesis": "the thesis's bare rule (threshold only)"}
     for m, (tab, what) in MEASURES.items():
-        if all(getattr(r, m) is None for r in rows):
+        if all(getattr(r, m) is None for r in every):
             continue
-        out += [f"## {what}" + (f" (thesis table {tab})" if tab else ""), "",
-                "Ours (mean over the fleets):", "", grid_table(rows, m), ""]
+        out += [f"## {what}" + (f" (thesis table {tab})" if tab else ""), ""]
+        for rule, rs in grids.items():
+            out += [f"Ours, {label.get(rule, rule)} (mean over the fleets):", "",
+                    grid_table(rs, m), ""]
         if tab:
             out += ["Thesis (mean over its three environments):", "", thesis_table(tab), ""]
     chosen = meta.get("chosen", CHOSEN)
