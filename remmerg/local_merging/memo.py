@@ -28,8 +28,7 @@ def grid_key(grid: OccupancyGrid) -> bytes:
     o = lat.origin
     h.update(repr((lat.shape, lat.resolution, o.x, o.y, o.yaw, grid.occupied_thresh,
                    grid.free_thresh, grid.logodds.dtype.str)).encode())
-    h.update(memoryview(grid.logodds).cast("B") if grid.logodds.flags.c_contiguous
-             else grid.logodds.tobytes())
+    h.update(grid.logodds.tobytes())
     return h.digest()
 
 
