@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from remmerg.tools import cmd_experiments
+from remmerg.tools import cmd_experiments, experiments_report
 from remmerg.tools.experiments import (
     THESIS_RULE,
     Config,
@@ -221,7 +221,10 @@ def test_the_command_measures_the_staged_fleet(tmp_path, capsys):
         assert (out / name).stat().st_size > 0
     (analysis,) = json.loads((out / "analysis.json").read_text())
     assert analysis["fixed"]["largest"] >= analysis["remmerg_largest"] or analysis["fixed"]["truncated"]
-    assert "Thesis (mean over its three environments)" in (out / "tables.md").read_text()
+    report = (out / "tables.md").read_text()
+    assert "Thesis (mean over its three environments)" in report
+    assert experiments_report.main([str(out)]) == 0  # the report again, from the files
+    assert (out / "tables.md").read_text() == report
 
 
 def test_a_fleet_without_truth_leaves_incorrect_empty(tmp_path, capsys):

@@ -268,6 +268,7 @@ def run(config: ExperimentsConfig) -> dict[str, Any]:
     for rule, rs in grids.items():
         write_plots(rs, config.out, "" if rule == "project" else "thesis_rule_")
     (config.out / "tables.md").write_text(tables_md(grids, comps, analyses, meta) + "\n")
+    (config.out / "meta.json").write_text(json.dumps(meta) + "\n")
     if not config.quiet:
         print(f"{PROG}: {sum(map(len, grids.values()))} runs + {len(comps)} comparisons over {len(config.fleets)} "
               f"fleets in {wall:.0f} s; wrote {config.out}", file=sys.stderr)

@@ -50,7 +50,7 @@ THESIS_DMAX, THESIS_THR, THESIS_HSET = (0, 1, 2, 3), (0.93, 0.95, 0.97), (8, 16,
 
 
 def _cell(v: Any) -> str:
-    return "" if v is None else (f"{v:.6g}" if isinstance(v, float) else str(v))
+    return "" if v is None else (repr(round(v, 9)) if isinstance(v, float) else str(v))
 
 
 def write_csv(rows: Sequence[Row], path: Path) -> None:
@@ -190,6 +190,37 @@ def analysis_tables(a: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+def analysis_summary(analyses: Sequence[dict[str, Any]], comparisons: Sequence[Row],
+                     thesis_grid: Sequence[Row], chosen: tuple[int, float, int]) -> str:
+    """One line per fleet: the edges, the best the possibility edges allow, ReMMerg's
+    largest hypothesis with each rule, and the deadlock shares."""
+    def largest(rows: Sequence[Row], fleet: str, variant: str | None = None) -> str:
+        r = next((r for r in rows if r.fleet == fleet and (variant is None or r.variant == variant)
+                  and (r.dmax, r.threshold, r.hset) == tuple(chosen)), None)
+        return "-" if r is None else str(r.largest)
+
+    lines = ["| fleet | maps | edges (wrong) | possibility sets | best allowed: fixed / adaptive "
+             "| ReMMerg: project rule / adaptive | thesis rule / adaptive "
+             "| deadlocks % fixed / adaptive |", "|---" * 8 + "|"]
+    for a in analyses:
+        f = a["fleet"]
+        wrong = sum(e["right"] is False for e in a["edges"])
+        sets = " ".join(str(len(s)) for s in a["sets"])
+        if "fixed" in a:
+            fx, ad = a["fixed"], a["adaptive"]
+            best = f"{fx['largest']} / {ad['largest']}"
+            d = [(sum(t["deadlocks"].values()), sum(v for k, v in t["levels"].items()
+                                                     if k in t["deadlocks"])) for t in (fx, ad)]
+            dead = f"{_pc(*d[0])} / {_pc(*d[1])}"
+        else:
+            best = dead = "-"
+        lines.append(f"| {f} | {len(a['maps'])} | {len(a['edges'])} ({wrong}) | {sets} | {best} "
+                     f"| {a['remmerg_largest']} / {largest(comparisons, f, 'adaptive')} "
+                     f"| {largest(thesis_grid, f)} / {largest(comparisons, f, 'thesis-rule-adaptive')} "
+                     f"| {dead} |")
+    return "\n".join(lines)
+
+
 def _pc(k: int, n: int) -> str:
     return f"{100.0 * k / n:.1f}" if n else "0"
 
@@ -276,7 +307,43 @@ def tables_md(grids: dict[str, Sequence[Row]], comparisons: Sequence[Row],
                 "Maps in the largest hypothesis (wrong merges in the final tree), per fleet:", "",
                 per_fleet_table(rows, comparisons, chosen), ""]
     if analyses:
-        out += ["## The full hypothesis set (thesis 5.3.1-5.3.3)", ""]
+        out += ["## The full hypothesis set (thesis 5.3.1-5.3.3)", "",
+                analysis_summary(analyses, comparisons, grids.get("thesis", []), chosen), ""]
         for a in analyses:
             out += [analysis_tables(a), ""]
     return "\n".join(out)
+
+
+def read_rows(path: Path) -> list[Row]:
+    """Rows back from a CSV written by :func:`write_csv`."""
+    ints = {"dmax", "hset", "maps", "largest", "accepted", "rejected", "early_kept",
+            "final_hypotheses", "incorrect", "local_merges", "cached_merges"}
+    text = {"fleet", "variant", "merger", "role", "same_as"}
+    out = []
+    with path.open(newline="") as f:
+        for d in csv.DictReader(f):
+            kw: dict[str, Any] = {}
+            for k, v in d.items():
+                kw[k] = v if k in text else None if v == "" else int(v) if k in ints else float(v)
+            out.append(Row(**kw))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m remmerg.tools.experiments_report DIR``: tables.md again from DIR's files."""
+    import json
+    import sys
+
+    d = Path((argv if argv is not None else sys.argv[1:])[0])
+    grids = {"project": read_rows(d / "results.csv")}
+    if (d / "results_thesis_rule.csv").exists():
+        grids["thesis"] = read_rows(d / "results_thesis_rule.csv")
+    meta = json.loads((d / "meta.json").read_text()) if (d / "meta.json").exists() else {}
+    analyses = json.loads((d / "analysis.json").read_text())
+    (d / "tables.md").write_text(tables_md(grids, read_rows(d / "comparisons.csv"), analyses,
+                                           meta) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
