@@ -113,6 +113,7 @@ def test_measures_from_a_log_whose_answers_are_known():
     assert measures(ev, 2, summary, 5, None)["incorrect_pct"] is None
     empty = measures([], 2, {"largest": 1, "hypotheses": []}, 5, None)
     assert (empty["rejected_pct"], empty["early_kept_pct"]) == (0.0, 0.0)
+    assert empty["largest_pct"] == 0.0  # lone maps: no hypothesis, as the thesis counts
 
 
 # -- the full hypothesis set ------------------------------------------------------------

@@ -6,7 +6,7 @@ budget), for every stage -- the thesis's protocol (5.2). Its measures
 (:func:`measures`):
 
 * ``largest_pct`` (5.1): local maps in the largest hypothesis of the final tree,
-  % of the fleet's maps.
+  % of the fleet's maps (0 when the tree holds no hypothesis: a lone map is none).
 * ``incorrect_pct`` (5.2): hypotheses of the final tree whose transform is wrong
   against the truth (beyond ``GROSS``: 20 cells at the right map's centroid, or
   10 degrees), % of the final tree's hypotheses; empty without truth.
@@ -202,10 +202,11 @@ def measures(events: Sequence[tuple[int, Event]], last_stage: int, summary: dict
                 accepts[i] = (accepts[i][0], False)
     early = sum(kept and stage < last_stage for stage, kept in accepts)
     hyps = summary["hypotheses"]
+    largest = summary["largest"] if hyps else 0  # a lone map is no hypothesis (thesis 5.1)
     out: dict[str, Any] = {
-        "largest": summary["largest"], "accepted": len(accepts), "rejected": rejected,
+        "largest": largest, "accepted": len(accepts), "rejected": rejected,
         "early_kept": early, "final_hypotheses": len(hyps),
-        "largest_pct": 100.0 * summary["largest"] / n_maps if n_maps else 0.0,
+        "largest_pct": _pct(largest, n_maps),
         "rejected_pct": _pct(rejected, len(accepts)),
         "early_kept_pct": _pct(early, len(accepts)),
         "incorrect": None, "incorrect_pct": None, "inexact_pct": None,
