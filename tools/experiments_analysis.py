@@ -51,6 +51,11 @@ def possibility_edges(finals: dict[str, OccupancyGrid], cfg: Config,
     return edges
 
 
+def _largest(summary: dict[str, Any]) -> int:
+    """Maps in the largest hypothesis; 0 without one (a lone map is none)."""
+    return summary["largest"] if summary["hypotheses"] else 0
+
+
 def _table(hs: HypothesisSet) -> dict[str, Any]:
     levels = hs.level_counts()
     dead = hs.deadlocks()
@@ -80,7 +85,7 @@ def analyse_fleet(fleet: str, finals: dict[str, OccupancyGrid], cfg: Config, mer
                                                                        gross=True)}
                   for e in edges],
         "sets": possibility_sets(names, edges),
-        "remmerg_largest": engine.summary()["largest"],
+        "remmerg_largest": _largest(engine.summary()),
     }
     if len(names) > MAX_MAPS:
         out["skipped"] = f"{len(names)} maps > {MAX_MAPS}"

@@ -163,8 +163,9 @@ def analysis_tables(a: dict[str, Any]) -> str:
         out.append(f"Hypotheses not enumerated: {a.get('skipped')}.")
         return "\n".join(out)
     fx, ad = a["fixed"], a["adaptive"]
-    out.append(f"ReMMerg's largest hypothesis: {a['remmerg_largest']} maps; the largest the "
-               f"possibility edges allow: {fx['largest']} (fixed threshold), {ad['largest']} "
+    out.append(f"ReMMerg's largest hypothesis: {_hyp(a['remmerg_largest'])} maps; the largest the "
+               f"possibility edges allow: {_hyp(fx['largest'])} (fixed threshold), "
+               f"{_hyp(ad['largest'])} "
                "(adaptive)" + (" -- enumeration truncated at the join cap" if fx["truncated"]
                                or ad["truncated"] else "") + ".")
     out += ["", "Map count in hypotheses (%), fixed threshold (tables 5.3-5.5):", "",
@@ -208,17 +209,22 @@ def analysis_summary(analyses: Sequence[dict[str, Any]], comparisons: Sequence[R
         sets = " ".join(str(len(s)) for s in a["sets"])
         if "fixed" in a:
             fx, ad = a["fixed"], a["adaptive"]
-            best = f"{fx['largest']} / {ad['largest']}"
+            best = f"{_hyp(fx['largest'])} / {_hyp(ad['largest'])}"
             d = [(sum(t["deadlocks"].values()), sum(v for k, v in t["levels"].items()
                                                      if k in t["deadlocks"])) for t in (fx, ad)]
             dead = f"{_pc(*d[0])} / {_pc(*d[1])}"
         else:
             best = dead = "-"
         lines.append(f"| {f} | {len(a['maps'])} | {len(a['edges'])} ({wrong}) | {sets} | {best} "
-                     f"| {a['remmerg_largest']} / {largest(comparisons, f, 'adaptive')} "
+                     f"| {_hyp(a['remmerg_largest'])} / {largest(comparisons, f, 'adaptive')} "
                      f"| {largest(thesis_grid, f)} / {largest(comparisons, f, 'thesis-rule-adaptive')} "
                      f"| {dead} |")
     return "\n".join(lines)
+
+
+def _hyp(k: int) -> int:
+    """Maps in a largest hypothesis: a count of 1 (one lone map) is no hypothesis."""
+    return k if k >= 2 else 0
 
 
 def _pc(k: int, n: int) -> str:

@@ -110,8 +110,10 @@ class HypothesisSet:
                     else 0.0 for m, c in row.items()} for k, row in per.items()}
 
     def largest(self) -> int:
-        """Maps in the largest possible hypothesis (1 with no possible merge)."""
-        return max((mask.bit_count() for mask, n in self.trees.items() if n), default=0)
+        """Maps in the largest possible hypothesis (0 with no possible merge: a lone
+        map is no hypothesis)."""
+        k = max((mask.bit_count() for mask, n in self.trees.items() if n), default=0)
+        return k if k >= 2 else 0
 
     def largest_sets(self) -> list[list[str]]:
         """The map sets of the largest possible hypotheses."""
