@@ -108,6 +108,9 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         #: hand-overs that arrived inside an iteration, merged after it
         self.stashed_states: list[tuple[str, bytes]] = []
         self.handovers, self.heal_seconds = 0, 0.0
+        #: where the engine's local merges are computed (a RemoteProposer farms them
+        #: out to workers); None keeps the engine's own
+        self.proposer: Any = None
 
     # -- designation (the rules live in remmerg.node.designation) -----------------
     @property
@@ -314,6 +317,8 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         """Run the engine once; its events, or None when it raised (state restored)."""
         t0 = time.process_time()
         self._iterating, self._dirty, self.fresh_maps = True, False, False
+        if self.proposer is not None:
+            self.engine.proposer = self.proposer  # engines are replaced on resume and recovery
         try:
             events = self.engine.iterate(self.t_max, **self._hooks())
         except Exception:  # noqa: BLE001 - a bug in one local merge must not stop the fleet
@@ -441,7 +446,9 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 "history_total": e.history.total(), "missing_maps": e.missing_maps(),
                 "deleted": sorted(x.hyp.id for x in e.rejected if x.kind == "deleted"),
                 "handovers": self.handovers, "absorbed": sorted(self.absorbed),
-                "heal_seconds": round(self.heal_seconds, 4)}
+                "heal_seconds": round(self.heal_seconds, 4),
+                **({"work": self.proposer.stats()} if hasattr(self.proposer, "stats") else {})}
+
 
 
 def _accepts(fn: Callable[..., Any], name: str) -> bool:

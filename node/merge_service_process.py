@@ -86,6 +86,9 @@ class MergeServiceConfig:
     duration: float | None = None
     partial_trees: bool = True
     map_wait: float = 0.25
+    #: farm local merges out to ``remmerg worker`` processes when any is alive
+    workers: bool = True
+    work_timeout: float = 5.0
 
 
 def _declare(session: Any, node: MergeService, box: Mailbox, cfg: MergeServiceConfig) -> list[Any]:
@@ -138,6 +141,10 @@ def run(cfg: MergeServiceConfig, *, stop: threading.Event | None = None) -> int:
         if cfg.partial_trees:
             node.publish = pub.put
         node.poll = lambda: _drain(session, node, box)
+        if cfg.workers:
+            from .work_client import RemoteProposer
+
+            node.proposer = RemoteProposer(session, node.fleet, timeout=cfg.work_timeout)
         if node.designation.stands_by_at_start(cfg.standby):
             log.info("merger %s stands by (other mergers alive: %s)", node.merger_id,
                      ", ".join(sorted(node.mergers)) or "none, --standby given")
@@ -145,6 +152,8 @@ def run(cfg: MergeServiceConfig, *, stop: threading.Event | None = None) -> int:
             node.activate()
         session.get(map_key(node.fleet), handler=box.on_reply, timeout=cfg.discover * 5)
         _loop(session, node, box, pub, cfg, stop)
+        if node.proposer is not None:
+            node.proposer.close()
         del keep
     _write_status(cfg.status, node)
     log.info("merger %s stopped at version %d", node.merger_id, node.version)
@@ -236,6 +245,12 @@ def _parser() -> argparse.ArgumentParser:
                    default=os.environ.get("REMMERG_PARTIAL_TREES", "on"),
                    help="also publish within an iteration, after re-evaluation and each accept "
                         "(default on; env REMMERG_PARTIAL_TREES, for benchmarks)")
+    p.add_argument("--workers", choices=("on", "off"), default="on",
+                   help="send local merges to `remmerg worker` processes when any is alive "
+                        "(default on; with none alive the merger works alone)")
+    p.add_argument("--work-timeout", type=float, default=5.0,
+                   help="seconds a worker may take for a request beyond its queue share "
+                        "before the merger computes it itself (default 5)")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     p.add_argument("--log-level", default="INFO")
     add_zenoh_args(p)
@@ -275,12 +290,15 @@ def config_from_args(a: argparse.Namespace) -> MergeServiceConfig:
         raise NodeUsageError(f"engine parameters: {exc}") from None
     if a.duration is not None and not a.duration > 0:
         raise NodeUsageError(f"--duration must be a positive number of seconds, got {a.duration}")
+    if not a.work_timeout > 0:
+        raise NodeUsageError(f"--work-timeout must be a positive number of seconds, got {a.work_timeout}")
     if not a.map_wait >= 0:
         raise NodeUsageError(f"--map-wait must be a number of seconds >= 0, got {a.map_wait}")
     return MergeServiceConfig(zenoh=zenoh_options(a, hub=True), merger_id=chunk_arg(a.merger_id, "merger id"),
                         state=a.state, t_max=a.t_max, params=params, standby=a.standby,
                         discover=a.discover, idle=a.idle, status=a.status, duration=a.duration,
-                        partial_trees=a.partial_trees == "on", map_wait=a.map_wait)
+                        partial_trees=a.partial_trees == "on", map_wait=a.map_wait,
+                        workers=a.workers == "on", work_timeout=a.work_timeout)
 
 
 def main(argv: list[str] | None = None) -> int:

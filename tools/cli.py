@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("remmerg.tools.viewer", "live web viewer of a fleet's global map"),
     "robot": ("remmerg.node.robot", "robot node: map and publish a local map over Zenoh"),
     "merger": ("remmerg.node.merge_service_process", "merger node: run ReMMerg and publish the hypothesis tree"),
+    "worker": ("remmerg.node.worker", "merge worker: computes the merger's local merges, farmed out over Zenoh"),
     "ros2": ("remmerg.node.ros2_gateway", "gateway to a ROS 2 fleet: OccupancyGrid maps in, global map + TF out"),
     "router": ("remmerg.node.router", "a Zenoh router for fleets spanning several machines"),
     "emulator": ("remmerg.tools.roomba_emulator", "a fake Roomba on a pseudo-terminal (Open Interface)"),

@@ -59,6 +59,7 @@ from .components import attempt_component, next_component, tiebreak
 from .cycles import Closure, Pending, item_edges, settle
 from .engine_params import EngineParams, merge_count
 from .events import Event
+from .proposer import LocalProposer, Proposer, planned_requests
 from .tree import (
     DELETED,
     PROPOSAL,
@@ -108,6 +109,8 @@ class Engine:
         self._alternatives: dict[tuple[str, str], Pending] = {}
         #: Hypotheses accepted by a closed loop -> the loop's other hypothesis.
         self._support: dict[str, str] = {}
+        #: Where attempts' local merges are computed (:mod:`remmerg.global_merging.proposer`).
+        self.proposer: Proposer = LocalProposer()
 
     # -- maps ---------------------------------------------------------------
     def update_map(self, map_id: str, grid: OccupancyGrid, version: int) -> bool:
@@ -171,6 +174,7 @@ class Engine:
         budget = self.params.t_max if t_max is None else t_max
         s = merge_count(n, budget, self.t_lok)
         attempts = 0
+        self._prefetch(s)
         while attempts < s and not (should_stop is not None and should_stop()):
             before = len(self.tree.hypotheses)
             pair = self._next_pair()
@@ -181,8 +185,10 @@ class Engine:
             else:
                 break
             attempts += 1
-            if progress is not None and len(self.tree.hypotheses) > before:
-                progress(events)
+            if len(self.tree.hypotheses) > before:
+                self._prefetch(s - attempts)  # the items changed: plan again
+                if progress is not None:
+                    progress(events)
         if self.params.settle_cycles and self._alternatives and not (
                 should_stop is not None and should_stop()):
             before = len(self.tree.hypotheses)
@@ -193,6 +199,11 @@ class Engine:
         self._renders = {k: v for k, v in self._renders.items() if k in live}
         self.log.extend(events)
         return events
+
+    def _prefetch(self, count: int) -> None:
+        """Tell the proposer the next ``count`` attempts (only if it has workers)."""
+        if count > 0 and self.proposer.capacity() > 0:
+            self.proposer.prefetch(planned_requests(self, count))
 
     def _top(self) -> list[str]:
         return [it for it in self.tree.top_level() if self._available(it)]
@@ -346,7 +357,8 @@ class Engine:
 
     def _propose(self, left: str, right: str, rejected: list[Rigid2D]) -> Any:
         t0 = time.perf_counter()
-        res = self.merger.propose(self.render(left), self.render(right), rejected, self._options)
+        res = self.proposer.propose(self.merger, self.render(left), self.render(right), rejected,
+                                    self._options)
         dt = time.perf_counter() - t0
         self.t_lok = dt if self.t_lok is None else 0.8 * self.t_lok + 0.2 * dt
         return res

@@ -1,0 +1,263 @@
+"""The merger's side of remote local merges: a proposer that farms attempts out.
+
+:class:`RemoteProposer` plugs into the engine (``engine.proposer``,
+:mod:`remmerg.global_merging.proposer`). It follows the workers' liveliness
+tokens (``remmerg/FLEET/alive/worker/*``); when the engine plans an iteration's
+attempts it keeps the first (the engine computes it at once) and deals the rest
+round-robin to ``[worker 1, worker 2, ..., this merger]``
+and sends each worker its share at once (``session.get`` on the worker's key,
+:mod:`remmerg.codec.work`), so the workers compute while the merger computes its
+own share and judges. Maps go inline the first time a worker is sent them, then
+by content hash only.
+
+When the engine asks for an attempt, the proposer looks for a request with the
+very same inputs (:meth:`ProposalRequest.key`) and waits for its reply until its
+deadline. A reply is used only if it decodes, is for this request (id and both
+hashes), holds at most ``hset`` candidates best first, and every candidate's
+EvaLIM, re-computed here, equals what the worker reported; then the result is
+exactly what ``merger.propose`` would have returned here. Anything else -- no
+worker, a worker gone mid-request (its query ends without a reply), a late reply,
+an error reply, garbage, a reply of another request, a wrong score -- is counted
+and the merge is computed here. A ``merge_missing`` reply (the worker lost its
+cache) is retried once with the maps inlined.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from remmerg.codec.keys import alive_key
+from remmerg.codec.work import decode_reply, encode_request, work_key
+from remmerg.errors import WireFormatError
+from remmerg.global_merging.proposer import ProposalRequest, Proposer
+from remmerg.local_merging.local_merger import LocalMerger, MergeOptions, MergeResult
+from remmerg.maps.grid import OccupancyGrid
+from remmerg.maps.transform import Rigid2D
+
+__all__ = ["RemoteProposer"]
+
+log = logging.getLogger("remmerg.merger")
+
+#: A worker's score must equal ours to this tolerance (both run the same code on
+#: the same cells, so honest replies agree exactly).
+SCORE_TOL = 1e-9
+#: Maps remembered as held by each worker (its LRU may have dropped some: it says so).
+SENT_MEMORY = 256
+
+
+@dataclass
+class _Pending:
+    """One request in flight (or answered, waiting for the engine)."""
+
+    req: ProposalRequest
+    rid: str
+    worker: str
+    deadline: float
+    done: threading.Event = field(default_factory=threading.Event)
+    replies: list[bytes] = field(default_factory=list)
+    errors: int = 0
+    retried: bool = False
+
+
+class RemoteProposer(Proposer):
+    """Farms the engine's planned attempts out to ``remmerg worker`` processes.
+
+    Parameters
+    ----------
+    session
+        An open Zenoh session.
+    fleet
+        The fleet's key chunk.
+    timeout
+        Seconds a request may take beyond its queue position's share
+        (``deadline = sent + timeout + position * mean worker seconds``).
+    local_share
+        Whether the merger computes one share of every batch itself.
+    """
+
+    def __init__(self, session: Any, fleet: str, *, timeout: float = 5.0,
+                 local_share: bool = True) -> None:
+        self.session, self.fleet = session, fleet
+        self.timeout, self.local_share = timeout, local_share
+        self._lock = threading.Lock()
+        self.workers: set[str] = set()
+        self._pending: OrderedDict[tuple[Any, ...], _Pending] = OrderedDict()
+        self._held: dict[str, OrderedDict[str, None]] = {}
+        self._ids = itertools.count(1)
+        self._prefix = f"{time.time_ns():x}"
+        self.mean_seconds = 0.2  # running mean of a worker's compute time
+        self.counts = dict(sent=0, used=0, local=0, fallback=0, malformed=0, wrong=0,
+                           foreign=0, lost=0, late=0, missing=0, bytes_sent=0)
+        self._token_prefix = alive_key(fleet, "worker")[:-1]
+        self._sub = session.liveliness().declare_subscriber(
+            alive_key(fleet, "worker"), self._on_token, history=True)
+
+    # -- workers ------------------------------------------------------------
+    def _on_token(self, sample: Any) -> None:
+        wid = str(sample.key_expr)[len(self._token_prefix):]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.workers.add(wid)
+            else:
+                self.workers.discard(wid)
+                self._held.pop(wid, None)
+        log.info("worker %s %s", wid, "joined" if sample.kind == zenoh.SampleKind.PUT else "left")
+
+    def capacity(self) -> int:
+        with self._lock:
+            return len(self.workers)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    # -- sending ------------------------------------------------------------
+    def prefetch(self, requests: Sequence[ProposalRequest]) -> None:
+        with self._lock:
+            workers = sorted(self.workers)
+        if not workers:
+            return
+        # The first planned attempt is the engine's next: it computes that one now.
+        # The rest are dealt round-robin over the workers and this merger.
+        slots: list[str | None] = list(workers) + ([None] if self.local_share else [])
+        position = dict.fromkeys(workers, 0)
+        now = time.monotonic()
+        self._expire(now)
+        for i, req in enumerate(requests[1:]):
+            key = req.key()
+            wid = slots[i % len(slots)]
+            if key in self._pending or wid is None:
+                continue
+            position[wid] += 1
+            p = _Pending(req, f"{self._prefix}-{next(self._ids)}", wid,
+                         now + self.timeout + position[wid] * self.mean_seconds)
+            self._pending[key] = p
+            self._send(p, inline=False)
+
+    def _send(self, p: _Pending, *, inline: bool) -> None:
+        held = self._held.setdefault(p.worker, OrderedDict())
+        ia, ib = inline or p.req.a_hash not in held, inline or p.req.b_hash not in held
+        payload = encode_request(p.req, p.rid, inline_a=ia, inline_b=ib)
+        for h in (p.req.a_hash, p.req.b_hash):
+            held[h] = None
+            held.move_to_end(h)
+        while len(held) > SENT_MEMORY:
+            held.popitem(last=False)
+        p.done.clear()
+        self.counts["sent"] += 1
+        self.counts["bytes_sent"] += len(payload)
+
+        def on_reply(reply: Any) -> None:
+            if reply.ok is not None:
+                p.replies.append(reply.ok.payload.to_bytes())
+            else:
+                p.errors += 1
+
+        try:
+            self.session.get(work_key(self.fleet, p.worker),
+                             zenoh.handlers.Callback(on_reply, p.done.set), payload=payload,
+                             target=zenoh.QueryTarget.BEST_MATCHING,
+                             consolidation=zenoh.ConsolidationMode.NONE,
+                             timeout=max(0.1, p.deadline - time.monotonic()))
+        except zenoh.ZError as exc:
+            log.warning("request to worker %s not sent: %s", p.worker, exc)
+            p.done.set()
+
+    def _expire(self, now: float) -> None:
+        """Forget requests past their deadline the engine never asked for, and cap
+        the answered ones kept for a later iteration."""
+        for key in [k for k, p in self._pending.items() if p.deadline < now - 60.0]:
+            del self._pending[key]
+        while len(self._pending) > 512:
+            self._pending.popitem(last=False)
+
+    # -- answering the engine -------------------------------------------------
+    def propose(self, merger: LocalMerger, a: OccupancyGrid, b: OccupancyGrid,
+                rejected: Sequence[Rigid2D], options: MergeOptions) -> MergeResult:
+        if self._pending:
+            req = ProposalRequest.make(merger.name, a, b, rejected, options)
+            p = self._pending.pop(req.key(), None)
+            if p is not None:
+                res = self._collect(p, req)
+                if res is not None:
+                    self.counts["used"] += 1
+                    return res
+                self.counts["fallback"] += 1
+        self.counts["local"] += 1
+        return merger.propose(a, b, rejected, options)
+
+    def _collect(self, p: _Pending, req: ProposalRequest) -> MergeResult | None:
+        """The verified result of ``p``, waiting until its deadline; None if none."""
+        while True:
+            left = p.deadline - time.monotonic()
+            if not p.done.wait(max(0.0, left)) and not p.replies:
+                self.counts["late"] += 1
+                return None
+            if not p.replies:
+                self.counts["lost"] += 1  # error reply, or the worker went away
+                return None
+            try:
+                reply = decode_reply(p.replies[0])
+            except WireFormatError as exc:
+                self._count("malformed", p, exc)
+                return None
+            if reply.id != p.rid or (reply.result is not None and
+                                     (reply.a_hash, reply.b_hash) != (req.a_hash, req.b_hash)):
+                self._count("foreign", p, "a reply for another request")
+                return None
+            if reply.missing and not p.retried and p.worker in self.workers:
+                self.counts["missing"] += 1
+                p.retried, p.replies = True, []
+                self._held.pop(p.worker, None)
+                p.deadline = time.monotonic() + self.timeout + self.mean_seconds
+                self._send(p, inline=True)
+                continue
+            if reply.result is None:
+                return None
+            why = _check(reply.result, req)
+            if why:
+                self._count("wrong", p, why)
+                return None
+            self.mean_seconds = 0.8 * self.mean_seconds + 0.2 * reply.seconds
+            return reply.result
+
+    def _count(self, what: str, p: _Pending, why: Any) -> None:
+        self.counts[what] += 1
+        if self.counts[what] <= 10 or self.counts[what] % 100 == 0:
+            log.warning("reply of worker %s dropped (%s #%d): %s", p.worker, what,
+                        self.counts[what], why)
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            workers = sorted(self.workers)
+        return {"workers": workers, **self.counts}
+
+
+def _check(res: MergeResult, req: ProposalRequest) -> str:
+    """Why a worker's result is not what ``merger.propose`` gives here ("" if it is)."""
+    opts = req.options
+    if res.merger != req.merger:
+        return f"merger {res.merger!r}, asked {req.merger!r}"
+    if len(res.candidates) > opts.hset or len(res.skipped) > opts.hset:
+        return f"more than hset = {opts.hset} candidates"
+    scores = [c.score for c in res.candidates]
+    if any(x < y for x, y in zip(scores, scores[1:], strict=False)):
+        return "candidates not best first"
+    ev = opts.evaluator(req.a, req.b)
+    for c in (*res.candidates, *res.skipped):
+        r = ev.evaluate(c.transform)
+        if not (math.isclose(r.score, c.score, abs_tol=SCORE_TOL)
+                and math.isclose(r.s_occ, c.s_occ, abs_tol=SCORE_TOL)
+                and math.isclose(r.s_free, c.s_free, abs_tol=SCORE_TOL)
+                and r.overlap_cells == c.overlap_cells):
+            return f"EvaLIM here {r.score:.6f}, worker says {c.score:.6f}"
+    return ""
