@@ -40,6 +40,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from remmerg.tools.benchmarks.pair_baseline import feature_baseline
 from remmerg.tools.common import progress, shared_maps
 
 from remmerg.local_merging.acceptance import AcceptRule, judge
@@ -55,53 +56,6 @@ TOL_CELLS, TOL_DEG = 2.0, 3.0
 
 
 # -- the baseline ---------------------------------------------------------------
-
-def feature_baseline(a: OccupancyGrid, b: OccupancyGrid, *, n_features: int = 1000,
-                     ratio: float = 0.7) -> Rigid2D | None:
-    """ORB + ratio test + RANSAC ``estimateAffinePartial2D`` (multirobot_map_merge's way).
-
-    Both maps are put on the finer resolution and fed to ORB as m-explore feeds its
-    grids: the raw int8 cells viewed as bytes (free 0, occupied 100, unknown 255).
-    Returns the rigid part of the similarity (scale dropped), or None.
-    """
-    res = min(a.resolution, b.resolution)
-    imgs, lats = [], []
-    for g in (a, b):
-        lat = g.lattice if g.resolution <= res * (1 + 1e-9) else Lattice(
-            (math.ceil(g.shape[0] * g.resolution / res), math.ceil(g.shape[1] * g.resolution / res)),
-            res, g.origin)
-        s = warp_array(g.states(), g.lattice, lat, Rigid2D.identity(), fill=UNKNOWN)
-        imgs.append(np.ascontiguousarray(s).view(np.uint8))
-        lats.append(lat)
-    orb = cv2.ORB_create(nfeatures=n_features)  # type: ignore[attr-defined]
-    ka, da = orb.detectAndCompute(imgs[0], None)
-    kb, db = orb.detectAndCompute(imgs[1], None)
-    if da is None or db is None or len(ka) < 3 or len(kb) < 3:
-        return None
-    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(db, da, k=2)
-    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < ratio * m[1].distance]
-    if len(good) < 3:
-        return None
-    pb = np.float32([kb[m.queryIdx].pt for m in good])
-    pa = np.float32([ka[m.trainIdx].pt for m in good])
-    m, inl = cv2.estimateAffinePartial2D(pb, pa, method=cv2.RANSAC, ransacReprojThreshold=3.0)
-    if m is None or inl is None or int(inl.sum()) < 3:
-        return None
-    # The rotation in world frames adds the origins' yaws to the pixel rotation.
-    yaw = math.atan2(m[1, 0], m[0, 0]) + lats[0].origin.yaw - lats[1].origin.yaw
-    keep = inl.ravel() > 0
-    # Pixel (x=col, y=row) -> world of each map; the rigid translation fits the inliers.
-    wa = _pixel_world(lats[0], pa[keep])
-    wb = _pixel_world(lats[1], pb[keep])
-    r = Rigid2D(0.0, 0.0, yaw)
-    t = (wa - r.apply(wb)).mean(axis=0)
-    return Rigid2D(float(t[0]), float(t[1]), yaw)
-
-
-def _pixel_world(lat: Lattice, px: np.ndarray) -> np.ndarray:
-    m = lat.pixel_to_world_matrix()
-    return px.astype(np.float64) @ m[:2, :2].T + m[:2, 2]
-
 
 # -- truth and errors -------------------------------------------------------------
 
@@ -398,6 +352,8 @@ def parse_config(argv: list[str] | None) -> BenchConfig:
     p.add_argument("--cache", type=Path, default=Path("/tmp/remmerg-bench-pair"),
                    help="reuse / store generated fleets here ('' to disable)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write all rows as JSON")
+    p.add_argument("--process", action="store_true",
+                   help="only time `remmerg pair` and the baseline as processes, side by side")
     p.add_argument("--quick", action="store_true",
                    help="1 seed, 3 robots, 200 s, timing on 3 maps at 250 and 1000 cells")
     a = p.parse_args(argv)
@@ -430,6 +386,15 @@ def main(argv: list[str] | None = None) -> int:
         # Re-run the same command line with BLAS limited to one thread (numpy is
         # imported already, too late to change it in this process).
         os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **_ONE_THREAD})
+    args = sys.argv[1:] if argv is None else list(argv)
+    if "--process" in args:  # remmerg pair as a process beside the baseline as one
+        args.remove("--process")
+        cfg = parse_config(args)
+        from remmerg.tools.benchmarks.pair_process import process_rows, process_table
+
+        sizes = cfg.sizes if "--sizes" in args else (350, 700, 1000, 1400)
+        print(process_table(process_rows(list(cfg.maps), sizes, cfg.timing_maps)))
+        return 0
     cfg = parse_config(argv)
     if not cfg.maps:
         print(f"tools/bench pair: no map YAML under {DEFAULT_MAPS}", file=sys.stderr)

@@ -102,8 +102,32 @@ class Probe:
         self.pending -= done
 
 
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _memory(launcher: Any) -> tuple[float, float]:
+    """(merger RSS, mean robot RSS) in MiB."""
+    procs = launcher.procs
+    robots = [_rss_mb(p.pid) for name, p in procs if name.startswith("robot")]
+    return _rss_mb(procs[0][1].pid), sum(robots) / max(1, len(robots))
+
+
+def _worker_computed(work: Path, k: int) -> int:
+    total = 0
+    for i in range(k):
+        try:
+            total += int(json.loads((work / "status" / f"worker{i}.json").read_text())["computed"])
+        except (OSError, ValueError, KeyError):
+            pass
+    return total
+
+
 def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: float,
-             world: str | None) -> dict[str, Any]:
+             world: str | None, workers: int = 0) -> dict[str, Any]:
     """Run one fleet of ``n`` robots; returns the measured figures."""
     from remmerg.node.session import ZenohOptions, open_session
     from remmerg.tools.demo import FLEET, DemoConfig, Launcher, _start_fleet, default_world
@@ -116,17 +140,24 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
     launcher = Launcher(work)
     try:
         join, endpoints = _start_fleet(cfg, world or default_world(), work, launcher)
+        for i in range(workers):
+            launcher.start(f"worker{i}", ["worker", "--id", f"w{i}", "--status",
+                                          str(work / "status" / f"worker{i}.json"), *join])
         opts = ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=endpoints, fleet=FLEET)
         with open_session(opts) as session:
             probe = Probe(session, FLEET, time.time() + warmup)
             merger_pid = launcher.procs[0][1].pid
             end = time.monotonic() + warmup + duration
-            cpu0, it0, att0, stop0 = None, 0, 0, 0
+            cpu0, it0, att0, stop0, done0, mem0 = None, 0, 0, 0, 0, (0.0, 0.0)
             while time.monotonic() < end:
                 probe.pump(0.2)
                 if cpu0 is None and time.time() >= probe.warmup_until:
                     cpu0, it0 = _cpu_seconds(merger_pid), _iterations(work)
                     att0, stop0 = _iterations(work, "attempts"), _iterations(work, "stopped_early")
+                    done0, mem0 = _worker_computed(work, workers), _memory(launcher)
+            mem1 = _memory(launcher)
+            done = _worker_computed(work, workers) - done0
+            used = _work_used(work)
             cpu = _cpu_seconds(merger_pid) - (cpu0 or 0.0)
             iters = _iterations(work) - it0
             errors = _iterations(work, "iteration_errors")
@@ -142,7 +173,9 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
     return {"robots": n, **_figures(probe), "iterations": iters,
             "cpu_per_iter": cpu / iters if iters else float("nan"),
             "merger_cpu_share": cpu / duration, "errors": errors, "stopped_early": stopped,
-            "attempts": attempts}
+            "attempts": attempts, "workers": workers, "worker_merges": done,
+            "worker_merges_per_s": done / duration / max(1, workers), "work_used": used,
+            "merger_mb": (mem0[0], mem1[0]), "robot_mb": (mem0[1], mem1[1])}
 
 
 def _figures(probe: Probe) -> dict[str, Any]:
@@ -158,11 +191,35 @@ def _figures(probe: Probe) -> dict[str, Any]:
             "largest": None if last is None else last.largest}
 
 
+def _work_used(work: Path) -> dict[str, int]:
+    try:
+        w = json.loads((work / "status" / "merger.json").read_text()).get("work", {})
+    except (OSError, ValueError):
+        return {}
+    return {k: v for k, v in w.items() if isinstance(v, int) and v}
+
+
 def _iterations(work: Path, field: str = "iterations") -> int:
     try:
         return int(json.loads((work / "status" / "merger.json").read_text())[field])
     except (OSError, ValueError, KeyError):
         return 0
+
+
+def _work_table(rows: list[dict[str, Any]]) -> str:
+    """Latency, CPU and memory per fleet size and worker count."""
+    lines = ["| robots | workers | to tree p50 / p95 (s) | merger CPU share | merge attempts "
+             "| by workers (per worker / s) | merger RSS MiB start -> end | robot RSS MiB "
+             "start -> end | largest | load avg |", "|" + "---|" * 10]
+    for r in rows:
+        m0, m1 = r["merger_mb"]
+        q0, q1 = r["robot_mb"]
+        lines.append(
+            f"| {r['robots']} | {r['workers']} | {r['tree_p50']:.2f} / {r['tree_p95']:.2f} | "
+            f"{100 * r['merger_cpu_share']:.0f} % | {r['attempts']} | {r['worker_merges']} "
+            f"({r['worker_merges_per_s']:.2f}) | {m0:.0f} -> {m1:.0f} | {q0:.0f} -> {q1:.0f} | "
+            f"{r['largest']} | {r['load']:.1f} |")
+    return "\n".join(lines)
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
@@ -225,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="run each size with the merger's partial trees off, then on")
     p.add_argument("--map-wait", default=None, metavar="S[,S...]",
                    help="the merger's --map-wait (env REMMERG_MAP_WAIT); several values: one run each")
+    p.add_argument("--workers", default="0", metavar="K[,K...]",
+                   help="`remmerg worker` processes beside the merger; several values: one run each")
     p.add_argument("--codec", nargs="*", type=Path, default=None, metavar="MAP.yaml",
                    help="only the wire-size table of these maps (default: ../shared/maps)")
     a = p.parse_args(argv)
@@ -236,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows = _runs(a)
     print(_table(rows))
+    print()
+    print(_work_table(rows))
     if a.json:
         print(json.dumps(rows))
     return 0
@@ -246,14 +307,15 @@ def _runs(a: argparse.Namespace) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     modes = ("off", "on") if a.compare else (os.environ.get("REMMERG_PARTIAL_TREES", "on"),)
     waits = a.map_wait.split(",") if a.map_wait else [os.environ.get("REMMERG_MAP_WAIT", "0.25")]
+    runs = [(m, w, int(k)) for m in modes for w in waits for k in a.workers.split(",")]
     for n in (int(x) for x in a.robots.split(",")):
-        for mode, wait in ((m, w) for m in modes for w in waits):
-            print(f"bench service: {n} robots, partial trees {mode}, map wait {wait} ...",
-                  file=sys.stderr, flush=True)
+        for mode, wait, k in runs:
+            print(f"bench service: {n} robots, partial trees {mode}, map wait {wait}, "
+                  f"{k} workers ...", file=sys.stderr, flush=True)
             os.environ["REMMERG_PARTIAL_TREES"] = mode  # read by the merger process
             os.environ["REMMERG_MAP_WAIT"] = str(float(wait))
             rows.append({**run_size(n, duration=a.duration, warmup=a.warmup, speed=a.speed,
-                                    t_max=a.t_max, world=a.world), "partial": mode,
+                                    t_max=a.t_max, world=a.world, workers=k), "partial": mode,
                          "map_wait": wait})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)  # kept should a later size fail
     return rows
