@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from remmerg.tools.common import (
     cli_entry,
     print_json,
 )
+from remmerg.tools.second_opinion import ahead
 
 from remmerg.local_merging.acceptance import AcceptRule, Verdict, judge
 from remmerg.local_merging.evalim import DEFAULT_D_MAX
@@ -149,10 +151,16 @@ def run(config: PairConfig) -> tuple[MergeResult, Verdict]:
     opts = MergeOptions(hset=config.hset, d_max=config.d_max, threshold=config.threshold,
                         time_budget=config.time_budget)
     start = time.perf_counter()
-    result = get_merger(config.merger).propose(a, b, (), opts)
-    say(f"{len(result.candidates)} candidates in {time.perf_counter() - start:.2f} s"
-        + (f" ({result.reason})" if result.reason else ""))
-    verdict = judge(a, b, result, config.rule(), options=opts)
+    rule = config.rule()
+    # The rule's second opinions (Hough when another merger wins) start now, on a
+    # second core, instead of after the first merger: same verdict, less wall time.
+    second = [n for n in rule.rival_mergers if n != config.merger] \
+        if rule.ambiguity > 0 and os.environ.get("REMMERG_PAIR_AHEAD", "1") != "0" else []
+    with ahead(second, a, b, opts):
+        result = get_merger(config.merger).propose(a, b, (), opts)
+        say(f"{len(result.candidates)} candidates in {time.perf_counter() - start:.2f} s"
+            + (f" ({result.reason})" if result.reason else ""))
+        verdict = judge(a, b, result, rule, options=opts)
     if result:
         say(verdict.reason)
     return result, verdict

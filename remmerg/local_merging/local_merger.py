@@ -36,6 +36,7 @@ __all__ = [
     "MergeResult",
     "available_mergers",
     "get_merger",
+    "merger_factory",
     "register_merger",
 ]
 
@@ -201,6 +202,15 @@ _REGISTRY: dict[str, Callable[[], LocalMerger]] = {}
 def register_merger(name: str, factory: Callable[[], LocalMerger]) -> None:
     """Make a merger available by name to :func:`get_merger` and the CLI."""
     _REGISTRY[name] = factory
+
+
+def merger_factory(name: str) -> Callable[[], LocalMerger]:
+    """The factory registered as ``name`` (to wrap it and register it back)."""
+    _load_builtin()
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown merger {name!r}; available: {', '.join(sorted(_REGISTRY))}") from None
 
 
 def _load_builtin() -> None:

@@ -3,7 +3,8 @@
 ``tools/bench pair --process [--sizes 350,700,1000,1400] [--timing-maps 3]``: crops of
 real maps (``scaled`` to the size, a 70 % crop under a random rigid transform, as the
 timing table of ``tools/bench pair``) written as map files; for each pair, in
-alternation, ``remmerg pair A B --json -q`` and ``python -m
+alternation, ``remmerg pair A B --json -q``, the same with the rule's second
+opinion computed after the first merger (``REMMERG_PAIR_AHEAD=0``, as before) and ``python -m
 remmerg.tools.benchmarks.pair_baseline A B`` (ORB + RANSAC
 ``estimateAffinePartial2D``, multirobot_map_merge's way). Reported: median wall and
 CPU seconds per call (CPU from ``wait4``: robust on a shared machine, where wall
@@ -28,11 +29,11 @@ import numpy as np
 __all__ = ["process_rows", "process_table"]
 
 
-def _call(argv: list[str]) -> tuple[str, float, float]:
+def _call(argv: list[str], **env: str) -> tuple[str, float, float]:
     """(stdout, wall seconds, CPU seconds of the child) of one process."""
     t0 = time.perf_counter()
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                         env=dict(os.environ, OPENCV_LOG_LEVEL="SILENT"))
+                         env=dict(os.environ, OPENCV_LOG_LEVEL="SILENT", **env))
     assert p.stdout is not None
     out = p.stdout.read().decode()
     _, status, ru = os.wait4(p.pid, 0)
@@ -58,14 +59,15 @@ def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int) -> lis
                 pa = write_map(a, Path(tmp) / f"{name}_{cells}_a.yaml")
                 pb = write_map(b, Path(tmp) / f"{name}_{cells}_b.yaml")
                 row: dict[str, Any] = {"world": name, "cells": cells, "shape": a.shape}
-                runs = {"pair": [sys.executable, "-m", "remmerg.tools.cli", "pair", str(pa),
-                                 str(pb), "--json", "-q"],
-                        "baseline": [sys.executable, "-m",
-                                     "remmerg.tools.benchmarks.pair_baseline", str(pa), str(pb)]}
-                for method, argv in runs.items():
-                    out, wall, cpu = _call(argv)
+                pair = [sys.executable, "-m", "remmerg.tools.cli", "pair", str(pa), str(pb),
+                        "--json", "-q"]
+                runs = {"pair": (pair, {}), "serial": (pair, {"REMMERG_PAIR_AHEAD": "0"}),
+                        "baseline": ([sys.executable, "-m", "remmerg.tools.benchmarks.pair_baseline",
+                                      str(pa), str(pb)], {})}
+                for method, (argv, env) in runs.items():
+                    out, wall, cpu = _call(argv, **env)
                     obj = json.loads(out) if out.strip() else None
-                    est = obj.get("best") if method == "pair" and obj else obj
+                    est = obj.get("best") if method != "baseline" and obj else obj
                     err = None if not est else pair_error(
                         a, b, Rigid2D(est["x"], est["y"], est["yaw"]), truth)
                     row[method] = {"wall": wall, "cpu": cpu, "err": err,
@@ -78,15 +80,17 @@ def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int) -> lis
 
 def process_table(rows: list[dict[str, Any]]) -> str:
     """Medians per size and overall."""
-    lines = ["| cells (longer side) | pairs | remmerg pair wall / CPU (s) | baseline wall / CPU (s) "
-             "| ratio wall / CPU | solved pair / baseline |", "|---|---|---|---|---|---|"]
+    lines = ["| cells (longer side) | pairs | remmerg pair wall / CPU (s) | same, second opinion "
+             "after (s) | baseline wall / CPU (s) | ratio wall / CPU | solved pair / baseline |",
+             "|---|---|---|---|---|---|---|"]
     groups = sorted({r["cells"] for r in rows})
     for label, sel in [*((str(c), [r for r in rows if r["cells"] == c]) for c in groups),
                        ("all", rows)]:
         med = {m: {k: statistics.median(r[m][k] for r in sel) for k in ("wall", "cpu")}
-               for m in ("pair", "baseline")}
+               for m in ("pair", "serial", "baseline")}
         ok = {m: sum(r[m]["ok"] for r in sel) for m in ("pair", "baseline")}
         lines.append(f"| {label} | {len(sel)} | {med['pair']['wall']:.2f} / {med['pair']['cpu']:.2f} "
+                     f"| {med['serial']['wall']:.2f} / {med['serial']['cpu']:.2f} "
                      f"| {med['baseline']['wall']:.2f} / {med['baseline']['cpu']:.2f} | "
                      f"{med['pair']['wall'] / med['baseline']['wall']:.2f} / "
                      f"{med['pair']['cpu'] / med['baseline']['cpu']:.2f} | "
