@@ -2,12 +2,12 @@
 
 :class:`RemoteProposer` plugs into the engine (``engine.proposer``,
 :mod:`remmerg.global_merging.proposer`). It follows the workers' liveliness
-tokens (``remmerg/FLEET/alive/worker/*``); when the engine plans an iteration's
-attempts it keeps the first (the engine computes it at once) and deals the rest
-round-robin to ``[worker 1, worker 2, ..., this merger]``
-and sends each worker its share at once (``session.get`` on the worker's key,
-:mod:`remmerg.codec.work`), so the workers compute while the merger computes its
-own share and judges. Maps go inline the first time a worker is sent them, then
+tokens (``remmerg/FLEET/alive/worker/*``). When the engine plans an iteration's
+attempts it keeps the first (the engine computes it at once) and sends the next
+ones to the workers, each kept ``depth`` (2) requests ahead (``session.get`` on the
+worker's key, :mod:`remmerg.codec.work`), topping them up at every attempt; the
+merger computes whatever no worker took, so the workers compute while the merger
+computes and judges. Maps go inline the first time a worker is sent them, then
 by content hash only.
 
 When the engine asks for an attempt, the proposer looks for a request with the
@@ -81,14 +81,17 @@ class RemoteProposer(Proposer):
     timeout
         Seconds a request may take beyond its queue position's share
         (``deadline = sent + timeout + position * mean worker seconds``).
-    local_share
-        Whether the merger computes one share of every batch itself.
+    depth
+        Requests queued at one worker at a time. Deeper queues keep a worker busy
+        through the merger's judging, but a request whose pair an accept (or a new
+        map version) changed meanwhile is computed for nothing.
     """
 
     def __init__(self, session: Any, fleet: str, *, timeout: float = 5.0,
-                 local_share: bool = True) -> None:
+                 depth: int = 2) -> None:
         self.session, self.fleet = session, fleet
-        self.timeout, self.local_share = timeout, local_share
+        self.timeout, self.depth = timeout, depth
+        self._plan: list[tuple[tuple[Any, ...], ProposalRequest]] = []
         self._lock = threading.Lock()
         self.workers: set[str] = set()
         self._pending: OrderedDict[tuple[Any, ...], _Pending] = OrderedDict()
@@ -122,24 +125,34 @@ class RemoteProposer(Proposer):
 
     # -- sending ------------------------------------------------------------
     def prefetch(self, requests: Sequence[ProposalRequest]) -> None:
+        # The first planned attempt is the engine's next: it computes that one now.
+        # The rest wait in the plan; each worker is kept ``depth`` requests ahead.
+        self._expire(time.monotonic())
+        self._plan = [(r.key(), r) for r in requests[1:]]
+        self._top_up()
+
+    def _top_up(self) -> None:
+        """Send the plan's next requests to the workers with room in their queue."""
         with self._lock:
             workers = sorted(self.workers)
-        if not workers:
+        if not workers or not self._plan:
             return
-        # The first planned attempt is the engine's next: it computes that one now.
-        # The rest are dealt round-robin over the workers and this merger.
-        slots: list[str | None] = list(workers) + ([None] if self.local_share else [])
-        position = dict.fromkeys(workers, 0)
+        queued = dict.fromkeys(workers, 0)
+        for p in self._pending.values():
+            if p.worker in queued and not p.done.is_set():
+                queued[p.worker] += 1
         now = time.monotonic()
-        self._expire(now)
-        for i, req in enumerate(requests[1:]):
-            key = req.key()
-            wid = slots[i % len(slots)]
-            if key in self._pending or wid is None:
+        while self._plan:
+            room = [w for w in workers if queued[w] < self.depth]
+            if not room:
+                return
+            key, req = self._plan.pop(0)
+            if key in self._pending:
                 continue
-            position[wid] += 1
+            wid = min(room, key=lambda w: (queued[w], w))
+            queued[wid] += 1
             p = _Pending(req, f"{self._prefix}-{next(self._ids)}", wid,
-                         now + self.timeout + position[wid] * self.mean_seconds)
+                         now + self.timeout + queued[wid] * self.mean_seconds)
             self._pending[key] = p
             self._send(p, inline=False)
 
@@ -183,9 +196,13 @@ class RemoteProposer(Proposer):
     # -- answering the engine -------------------------------------------------
     def propose(self, merger: LocalMerger, a: OccupancyGrid, b: OccupancyGrid,
                 rejected: Sequence[Rigid2D], options: MergeOptions) -> MergeResult:
-        if self._pending:
+        if self._pending or self._plan:
             req = ProposalRequest.make(merger.name, a, b, rejected, options)
-            p = self._pending.pop(req.key(), None)
+            key = req.key()
+            p = self._pending.pop(key, None)
+            # whatever the engine reaches is no longer sent; the workers get the next
+            self._plan = [(k, r) for k, r in self._plan if k != key]
+            self._top_up()
             if p is not None:
                 res = self._collect(p, req)
                 if res is not None:

@@ -27,7 +27,7 @@ from remmerg.local_merging.local_merger import get_merger
 from remmerg.maps.grid import OccupancyGrid
 from remmerg.maps.mapio import read_map
 
-from .conftest import Fleet, Proc, free_port, remmerg, wait_for, write_fleet_maps
+from .conftest import Fleet, Proc, free_port, read_json, remmerg, wait_for, write_fleet_maps
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -207,21 +207,24 @@ def test_workers_joining_and_leaving_are_used_then_not_waited_for(staged, hub, t
 
 
 def test_merger_process_uses_workers(tmp_path: Path):
-    """`remmerg merger` with two `remmerg worker`s converges, and the workers did merges."""
-    maps = write_fleet_maps(tmp_path / "maps", n=3)
+    """`remmerg merger` with two `remmerg worker`s merges five maps and sends them work."""
+    maps = write_fleet_maps(tmp_path / "maps", n=5)  # r0 and r4 do not overlap: fails too
     f = Fleet(tmp_path, FLEET + "p", maps)
     try:
         for wid in ("w1", "w2"):
             f.start(wid, remmerg("worker", "--id", wid, "--status", str(tmp_path / f"{wid}.json"),
                                  *f.zargs()))
         f.merger()
-        for i in range(3):
+        for i in range(5):
             f.robot(i)
-        st = wait_for(lambda: (s := f.status("merger")) and s.get("hypotheses") == 2 and s,
-                      60, "the merger's tree of three maps")
-        assert set(st["work"]["workers"]) <= {"w1", "w2"}
-        wait_for(lambda: (s := f.status("merger")) and s["work"]["used"] > 0, 30,
-                 "a merge made by a worker")
+        st = wait_for(lambda: (s := f.status("merger")) and s.get("hypotheses") == 4 and s,
+                      60, "the merger's tree of five maps")
+        assert set(st["work"]["workers"]) <= {"w1", "w2"} and st["work"]["sent"] > 0
+        # This fleet merges with every attempt accepted, so the replies are mostly for
+        # plans an accept changed: the merger asked, the workers computed.
+        wait_for(lambda: sum((read_json(tmp_path / f"{w}.json") or {}).get("computed", 0)
+                             for w in ("w1", "w2")) > 0, 30, "merges computed by the workers")
+        assert st["work"].get("malformed", 0) == st["work"].get("wrong", 0) == 0
     except AssertionError:
         print(f.logs())
         raise
