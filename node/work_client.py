@@ -81,6 +81,9 @@ class RemoteProposer(Proposer):
     timeout
         Seconds a request may take beyond its queue position's share
         (``deadline = sent + timeout + position * mean worker seconds``).
+    overtake
+        Compute a merge here rather than wait longer for a worker than a merge
+        takes here (the default); off, the merger waits until the deadline.
     depth
         Requests queued at one worker at a time. Deeper queues keep a worker busy
         through the merger's judging, but a request whose pair an accept (or a new
@@ -88,9 +91,9 @@ class RemoteProposer(Proposer):
     """
 
     def __init__(self, session: Any, fleet: str, *, timeout: float = 5.0,
-                 depth: int = 2) -> None:
+                 depth: int = 2, overtake: bool = True) -> None:
         self.session, self.fleet = session, fleet
-        self.timeout, self.depth = timeout, depth
+        self.timeout, self.depth, self.overtake = timeout, depth, overtake
         self._plan: list[tuple[tuple[Any, ...], ProposalRequest]] = []
         self._lock = threading.Lock()
         self.workers: set[str] = set()
@@ -99,8 +102,10 @@ class RemoteProposer(Proposer):
         self._ids = itertools.count(1)
         self._prefix = f"{time.time_ns():x}"
         self.mean_seconds = 0.2  # running mean of a worker's compute time
+        #: running mean of a merge computed here; None until one was
+        self.local_seconds: float | None = None
         self.counts = dict(sent=0, used=0, local=0, fallback=0, malformed=0, wrong=0,
-                           foreign=0, lost=0, late=0, missing=0, bytes_sent=0)
+                           foreign=0, lost=0, late=0, overtaken=0, missing=0, bytes_sent=0)
         self._token_prefix = alive_key(fleet, "worker")[:-1]
         self._sub = session.liveliness().declare_subscriber(
             alive_key(fleet, "worker"), self._on_token, history=True)
@@ -210,14 +215,23 @@ class RemoteProposer(Proposer):
                     return res
                 self.counts["fallback"] += 1
         self.counts["local"] += 1
-        return merger.propose(a, b, rejected, options)
+        t0 = time.perf_counter()
+        res = merger.propose(a, b, rejected, options)
+        dt = time.perf_counter() - t0
+        self.local_seconds = dt if self.local_seconds is None else 0.8 * self.local_seconds + 0.2 * dt
+        return res
 
     def _collect(self, p: _Pending, req: ProposalRequest) -> MergeResult | None:
-        """The verified result of ``p``, waiting until its deadline; None if none."""
+        """The verified result of ``p``; None if none. It waits until the deadline, but
+        no longer than a merge takes here: a worker that is that far behind (its
+        core is busy with other work) is overtaken, so a worker never slows the
+        merger by more than one local merge's time."""
         while True:
-            left = p.deadline - time.monotonic()
-            if not p.done.wait(max(0.0, left)) and not p.replies:
-                self.counts["late"] += 1
+            now = time.monotonic()
+            until = p.deadline if self.local_seconds is None or not self.overtake else \
+                min(p.deadline, now + self.local_seconds)
+            if not p.done.wait(max(0.0, until - now)) and not p.replies:
+                self.counts["late" if until >= p.deadline else "overtaken"] += 1
                 return None
             if not p.replies:
                 self.counts["lost"] += 1  # error reply, or the worker went away

@@ -88,7 +88,9 @@ def _worker(hub: tuple[Any, str, Path], wid: str) -> Proc:
 def test_two_workers_build_the_tree_of_the_merger_alone(staged, hub):
     stages, reference = staged
     workers = [_worker(hub, "wa"), _worker(hub, "wb")]
-    prop = RemoteProposer(hub[0], FLEET, timeout=20.0)
+    # overtake off: on a loaded machine the merger would rather compute than wait,
+    # and this test is about the replies being used
+    prop = RemoteProposer(hub[0], FLEET, timeout=20.0, overtake=False)
     try:
         wait_for(lambda: prop.capacity() == 2, 30, "both workers' tokens")
         assert _run(stages, prop) == reference
@@ -177,7 +179,7 @@ def test_garbage_and_foreign_replies_are_dropped_and_counted(staged, hub):
 
 def test_workers_joining_and_leaving_are_used_then_not_waited_for(staged, hub, tmp_path):
     stages, reference = staged
-    prop = RemoteProposer(hub[0], FLEET, timeout=30.0)
+    prop = RemoteProposer(hub[0], FLEET, timeout=30.0, overtake=False)
     procs: list[Proc] = []
     seen: dict[str, int] = {}
 
