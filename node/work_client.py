@@ -51,6 +51,9 @@ log = logging.getLogger("remmerg.merger")
 #: A worker's score must equal ours to this tolerance (both run the same code on
 #: the same cells, so honest replies agree exactly).
 SCORE_TOL = 1e-9
+#: Requests (answered or not) kept for the engine at most: each holds its two maps,
+#: so this bounds the memory they pin; one not asked for 10 s past its deadline goes.
+MAX_KEPT = 64
 #: Maps remembered as held by each worker (its LRU may have dropped some: it says so).
 SENT_MEMORY = 256
 
@@ -193,9 +196,9 @@ class RemoteProposer(Proposer):
     def _expire(self, now: float) -> None:
         """Forget requests past their deadline the engine never asked for, and cap
         the answered ones kept for a later iteration."""
-        for key in [k for k, p in self._pending.items() if p.deadline < now - 60.0]:
+        for key in [k for k, p in self._pending.items() if p.deadline < now - 10.0]:
             del self._pending[key]
-        while len(self._pending) > 512:
+        while len(self._pending) > MAX_KEPT:
             self._pending.popitem(last=False)
 
     # -- answering the engine -------------------------------------------------
