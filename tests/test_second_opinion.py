@@ -9,7 +9,7 @@ from remmerg.local_merging.acceptance import AcceptRule, judge
 from remmerg.local_merging.local_merger import MergeOptions, get_merger, merger_factory
 from remmerg.maps.grid import OccupancyGrid
 from remmerg.maps.transform import Rigid2D
-from remmerg.robot_side.sim import generate_rooms
+from remmerg.robot_side.world import generate_rooms
 
 
 def test_ahead_gives_the_same_verdict_and_restores_the_registry():

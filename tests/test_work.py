@@ -20,7 +20,7 @@ from remmerg.global_merging.proposer import ProposalRequest, Proposer, content_h
 from remmerg.local_merging.local_merger import MergeOptions, get_merger
 from remmerg.maps.grid import OccupancyGrid
 from remmerg.maps.transform import Rigid2D
-from remmerg.robot_side.sim import generate_rooms
+from remmerg.robot_side.world import generate_rooms
 
 
 @pytest.fixture(scope="module")
