@@ -1,23 +1,29 @@
 """Benchmark of the ReMMerg engine: ``tools/bench merge [--json] [...]``.
 
-Part 1, quality (thesis 5.2-5.3): fleets of 5-9 simulated robots mapping each
-world of ../shared/maps (``tools.dataset.make_fleet``, 5 growing stages, as the
-thesis staged its maps), merged by the engine with ``--steps`` iterations after
-each stage. Per fleet: the largest hypothesis as % of the maps, hypotheses of the
-final tree that are incorrect, every merge ever accepted and how many of them were
-later deleted (the thesis's "rejected hypotheses %").
+Part 1, quality (thesis 5.2-5.3): fleets of simulated robots (3-7 by default; one
+3.5 m sensor, or with ``--mixed`` three kinds of robot in turn) mapping each world
+of a map set of ../shared/maps (``--set``: ``dev`` to tune on, ``heldout`` to report
+on, ``old`` = sessions 1-3's seven maps; ``tools.dataset.make_fleet``, cached on
+disk), merged by the engine from their final maps (one feed, ``--steps``
+iterations) and from their staged maps (5 growing stages, ``--steps`` iterations
+after each), ``--modes``. Per fleet: the largest hypothesis, the connectivity
+ceilings (largest groups joined through pairs whose true placement overlaps >= 20 %
+/ >= 10 % of the smaller map), gross-wrong and near-miss hypotheses of the final
+tree, every merge ever accepted and how many were later deleted, loop-closed
+accepts, and the right candidates the rule refused, by reason.
 
 A hypothesis <A, B, T> is incorrect when, at the centroid of B's known cells, T
 and the true transform (from the dataset's truth) differ by more than
 ``--tol-cells`` cells, or their yaws by more than ``--tol-deg`` degrees; "gross"
-counts those off by more than 10 cells or 10 degrees (wrong merges, as opposed to
+counts those off by more than 20 cells or 10 degrees (wrong merges, as opposed to
 a few cells of the robots' own odometry drift). "Largest right" counts only the
 maps placed right relative to each other (joined through hypotheses that are not
 gross-wrong): a wrong merge adds to "largest", never to it.
 
 Part 2, speed: one engine iteration for 16 robots with maps of 1000 x 1000 cells
 (windows of the largest world in random frames): a full tree re-evaluated after
-every map changed, an iteration with nothing changed, and one local merge.
+every map changed, an iteration with nothing changed, and one local merge, in CPU
+seconds of the process (the machine is shared).
 """
 
 from __future__ import annotations
