@@ -112,6 +112,8 @@ class Engine:
         self._alternatives: dict[tuple[str, str], Pending] = {}
         #: Hypotheses accepted by a closed loop -> the loop's other hypothesis.
         self._support: dict[str, str] = {}
+        #: What :func:`~.settling.settle_loops` last found no loop in (not persisted).
+        self._settled_on: Any = None
         #: Where attempts' local merges are computed (:mod:`remmerg.global_merging.proposer`).
         self.proposer: Proposer = LocalProposer()
 

@@ -42,6 +42,7 @@ class SettlingHost(ComponentHost, Protocol):
     _judged: dict[str, int]
     _grids: dict[str, OccupancyGrid]
     _options: Any
+    _settled_on: Any
 
     def _orient(self, a: str, b: str) -> tuple[str, str]: ...
 
@@ -85,7 +86,11 @@ def keep_alternatives(eng: SettlingHost, left: str, right: str, verdict: Verdict
 
 def settle_loops(eng: SettlingHost, emit: Callable[[Event], None]) -> None:
     """Accept the loops that the refused placements close (:func:`remmerg.cycles.settle`);
-    each accepted loop changes the items, so the loops are found again after it."""
+    each accepted loop changes the items, so the loops are found again after it.
+    Nothing is looked at again while the evidence, the items and the maps' versions
+    are those it last found no loop in."""
+    if _inputs(eng) == eng._settled_on:
+        return
     for _ in range(len(eng._alternatives)):
         owner: dict[str, str] = {}
         pose: dict[str, Rigid2D] = {}
@@ -96,14 +101,22 @@ def settle_loops(eng: SettlingHost, emit: Callable[[Event], None]) -> None:
                               if p.left not in owner or owner[p.left] != owner.get(p.right)}
         edges = item_edges(eng._alternatives.values(), owner, pose)
         if len(edges) < 3:
-            return
+            break
         items = {i for k in edges for i in k}
         centre = {i: _centre(eng._grids[eng.tree.leftmost(i)]) for i in items}
         cell = max(eng._cell(i) for i in items)
         closures = settle(edges, centre, dist=eng.params.cycle_cells * cell,
                           angle=math.radians(eng.params.cycle_degrees))
         if not any(accept_closure(eng, c, emit) for c in closures):
-            return
+            break
+    eng._settled_on = _inputs(eng)
+
+
+def _inputs(eng: SettlingHost) -> tuple[Any, ...]:
+    """What a loop search depends on: the evidence, the top-level items, the maps' versions."""
+    top = eng._top()
+    return (tuple((k, p.iteration) for k, p in sorted(eng._alternatives.items())), tuple(top),
+            tuple(sorted(eng._versions_of(*top).items())))
 
 def accept_closure(eng: SettlingHost, c: Closure, emit: Callable[[Event], None]) -> bool:
     """Accept loop ``c`` as two hypotheses -- its best-scoring pair first, then

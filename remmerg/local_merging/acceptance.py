@@ -285,6 +285,14 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
 
     cell = cell or max(a.resolution, b.resolution)
     dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
+    made: list[Callable[[Rigid2D], EvalResult]] = []
+
+    def ev(t: Rigid2D) -> EvalResult:
+        # One evaluator for the probes and the slide search, built only if needed.
+        if not made:
+            made.append(evaluate or (options or MergeOptions()).evaluator(a, b).evaluate)
+        return made[0](t)
+
     pool = [(c.transform, c.score) for c in result.candidates[1:]]
     won = best.merger or result.merger
     opinions = [(c.transform, c.score, c.overlap_cells) for name in rule.rival_mergers
@@ -293,7 +301,6 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
     pool += [(t, s) for t, s, n in (*extra, *opinions) if counts(n)]
     rival = best_rival(pool, best.transform, dist=dist, angle=angle)
     if rule.ambiguity > 0 and rule.probe_rivals:
-        ev = evaluate or (options or MergeOptions()).evaluator(a, b).evaluate
         probed = probe_rival_placement(ev, a, b, best.transform, best.score, rule,
                                        lambda r: counts(r.overlap_cells), cell)
         if probed is not None:
@@ -308,7 +315,6 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
                                              best.score - 2 * rule.ambiguity, dist=dist,
                                              angle=angle)
     if not refusal:
-        ev = evaluate or (options or MergeOptions()).evaluator(a, b).evaluate
         note, refusal = pinned(a, b, best.transform, rule, note, evaluate=ev, score=best.score,
                                cell=cell)
     return Verdict(not refusal, best.score, rule.threshold, rival, frac, refusal, note,
