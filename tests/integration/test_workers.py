@@ -216,9 +216,15 @@ def test_merger_process_uses_workers(tmp_path: Path):
         for wid in ("w1", "w2"):
             f.start(wid, remmerg("worker", "--id", wid, "--status", str(tmp_path / f"{wid}.json"),
                                  *f.zargs()))
-        f.merger()
         for i in range(5):
             f.robot(i)
+        wait_for(lambda: all("up on" in f.procs[f"r{i}"].text() for i in range(5)), 30,
+                 "the five robots")
+        # Started last, and looking 2 s for another merger before it takes over, the
+        # merger has every map and both workers' tokens before its first iteration, so
+        # that iteration plans four attempts and sends three. (Started first, it saw each
+        # map arrive alone, and on a fast machine merged them all before seeing a worker.)
+        f.merger("merger", "--discover", "2")
         st = wait_for(lambda: (s := f.status("merger")) and s.get("hypotheses") == 4 and s,
                       60, "the merger's tree of five maps")
         assert set(st["work"]["workers"]) <= {"w1", "w2"} and st["work"]["sent"] > 0
