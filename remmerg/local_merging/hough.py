@@ -3,7 +3,8 @@
 The search behind :class:`HoughMerger` (registered as ``"hough"``); docs/pair.md
 has the reasons and measurements behind each change to Carpin's method:
 
-1. Both maps are put on the finer of their resolutions; their occupied cells
+1. Both maps are put on the finer of their resolutions (or the coarser:
+   :attr:`HoughParams.coarser_lattice`); their occupied cells
    become points in each map's world frame (so origins with yaw are handled
    once, here). Large maps are searched on a max-pooled copy whose longer side
    is at most :attr:`HoughParams.search_cells` cells.
@@ -84,6 +85,14 @@ class HoughParams:
     theta_bins: int = 180
     #: Longer side (cells) of the pooled copy the search runs on; larger maps are pooled.
     search_cells: int = 512
+    #: Search two maps of different resolutions on the coarser one (the finer pooled
+    #: to it) rather than on the finer (the coarser resampled, its walls then twice
+    #: as thick as the other's). Off: on the dev mixed-sensor pairs that share >= 20 %
+    #: it made the best candidate right for 31 instead of 28 of 49 mixed-resolution
+    #: pairs (hough alone), but the fleets merged from their staged maps lost
+    #: robots (hough 82.1 -> 78.3 %, auto 80.9 -> 76.5 % with quarter turns) and had
+    #: more near misses (docs/bench/merge.md, round 6).
+    coarser_lattice: bool = False
     #: Rotation peaks kept from the spectrum correlation (each also taken + pi).
     rotation_peaks: int = 6
     #: Each rotation peak is tried at these offsets (degrees). With bent walls (odometry
@@ -91,6 +100,15 @@ class HoughParams:
     #: candidates in 95 % instead of 90 % of the dev pairs, but EvaLIM then preferred a
     #: wrong candidate more often (false accepts 8.7 % instead of 4.8 %), found no more.
     yaw_offsets_deg: tuple[float, ...] = (0.0,)
+    #: Each rotation is also tried a quarter turn away (its + pi twin covers the
+    #: other quarter), even where another rotation peak lies (near-duplicates gave
+    #: the turn search more starting points: 65 against 63 right). In a building of
+    #: right angles the spectra peak at both wall directions, and when two maps saw
+    #: a corridor and the corridors crossing it in different proportions, the
+    #: correlation's peak can name the wrong one: the best candidate is then 90
+    #: degrees off (seen on the dev mixed-sensor pairs: 0.93 at -90.6 deg against
+    #: 0.98 at the truth). Right bests 60 -> 65 of 88 dev pairs (hough alone).
+    quarter_turns: bool = True
     #: Each rotation peak is moved to the best turn within +-this many degrees
     #: (``turn_search_steps`` per side) by the peak of the 2-D wall correlation;
     #: 0 keeps the spectrum's peak. With bent walls a spectrum peak can miss by
@@ -154,7 +172,8 @@ class _Search:
     def __init__(self, a: OccupancyGrid, b: OccupancyGrid, params: HoughParams,
                  states: tuple[NDArray[np.int8], NDArray[np.int8]] | None = None) -> None:
         self.params = params
-        self.res = min(a.resolution, b.resolution)
+        self.res = max(a.resolution, b.resolution) if self.params.coarser_lattice \
+            else min(a.resolution, b.resolution)
         k_a, k_b = a.resolution / self.res, b.resolution / self.res
         longest = max(max(a.shape) * k_a, max(b.shape) * k_b)
         self.pool = max(1, math.ceil(longest / params.search_cells))
@@ -359,6 +378,8 @@ class HoughMerger(LocalMerger):
                                    self.name, stats)
         rots = rotation_candidates(hs_a, hs_b, peaks=p.rotation_peaks, ratio=p.rotation_peak_ratio)
         yaws = [r + math.radians(d) for r, _ in rots for d in p.yaw_offsets_deg]
+        if p.quarter_turns:
+            yaws += [y + 0.5 * math.pi for y in yaws]
         lap("spectra")
         raw = search.raw_candidates(hs_a, yaws)
         if len(raw) == 0:

@@ -1,6 +1,7 @@
 """Grids, point sets and lookup tables behind the Hough merger's search.
 
-Internal to :mod:`remmerg.local_merging.hough`: both maps on one resolution (full and max-pooled),
+Internal to :mod:`remmerg.local_merging.hough`: both maps on one resolution (the coarser of
+theirs; full and max-pooled),
 their occupied / free cells as world points, per-cell tables summed at many posed
 point sets at once (ranking and refinement), and a's wall field for 2-D
 translation search by FFT correlation. Poses are (x, y, yaw) rows mapping b's
@@ -154,14 +155,34 @@ class MapView:
 
 def on_resolution(grid: OccupancyGrid, res: float, states: NDArray[np.int8] | None = None
                   ) -> tuple[NDArray[np.int8], Lattice]:
-    """The grid's states (or ``states``, its states given) resampled (nearest cell) to the finer ``res``."""
+    """The grid's states (or ``states``, its states given) on resolution ``res``, and their lattice.
+
+    A coarser grid is resampled (nearest cell); a finer one is pooled: a cell of
+    ``res`` is occupied when any of the grid's cells whose centres fall in it is,
+    else free when any is, else unknown -- how a sensor mapping at ``res`` would
+    have marked it, so both maps' walls are alike thick.
+    """
     if states is None:
         states = grid.states()
-    if grid.resolution <= res * (1 + 1e-9):
-        return states, grid.lattice
     k = grid.resolution / res
-    lat = Lattice((math.ceil(grid.shape[0] * k), math.ceil(grid.shape[1] * k)), res, grid.origin)
-    return warp_array(states, grid.lattice, lat, Rigid2D.identity(), fill=UNKNOWN), lat
+    if abs(k - 1.0) <= 1e-9:
+        return states, grid.lattice
+    shape = (math.ceil(grid.shape[0] * k), math.ceil(grid.shape[1] * k))
+    lat = Lattice(shape, res, grid.origin)
+    if k > 1.0:
+        return warp_array(states, grid.lattice, lat, Rigid2D.identity(), fill=UNKNOWN), lat
+    # Coarse cell of each fine cell centre (the lattices share their origin).
+    rows = np.minimum(((np.arange(grid.shape[0]) + 0.5) * k).astype(np.int64), shape[0] - 1)
+    cols = np.minimum(((np.arange(grid.shape[1]) + 0.5) * k).astype(np.int64), shape[1] - 1)
+    idx = (rows[:, None] * shape[1] + cols[None, :]).ravel()
+    flat = states.ravel()
+    n = shape[0] * shape[1]
+    occ = np.bincount(idx[flat == OCCUPIED], minlength=n) > 0
+    free = np.bincount(idx[flat == FREE], minlength=n) > 0
+    out = np.full(n, UNKNOWN, np.int8)
+    out[free] = FREE
+    out[occ] = OCCUPIED
+    return out.reshape(shape), lat
 
 
 def map_view(grid: OccupancyGrid, res: float, f: int, states: NDArray[np.int8] | None = None) -> MapView:

@@ -379,6 +379,47 @@ def pair_acceptance(cache: Path, seeds: list[str], merger: str) -> dict[str, dic
     return out
 
 
+def pair_rule(args: argparse.Namespace) -> dict[str, int]:
+    """Every pair of every fleet's final maps, the merger's best judged by the rule
+    (as ``remmerg pair``'s ``accepted``), pairs without overlap included. Right =
+    within ``--tol-cells`` / ``--tol-deg`` of the truth; gross = > 20 cells / 10 deg."""
+    from remmerg.local_merging.acceptance import judge
+    from remmerg.local_merging.local_merger import get_merger
+
+    out = dict(pairs=0, accepted=0, shared=0, right_shared=0, right_accepted=0, false=0, gross=0)
+    for world, robots, seed in fleet_specs(args):
+        fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.mixed)
+        params = engine_params(args, seed)
+        opts, rule = params.merge_options(), params.accept_rule(params.threshold)
+        judge_t = Judge(fleet, args.tol_cells, args.tol_deg)
+        maps = {name: st[-1] for name, st in fleet.stages.items()}
+        names = sorted(maps)
+        merger = get_merger(params.merger)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                ga, gb = maps[a], maps[b]
+                truth = fleet.truth[a].inverse() @ fleet.truth[b]
+                r = opts.evaluator(ga, gb).evaluate(truth)
+                shared = r.overlap_cells / max(1, min(ga.known_count(), gb.known_count())) >= 0.2
+                res = merger.propose(ga, gb, (), opts)
+                verdict = judge(ga, gb, res, rule, options=opts)
+                best = res.candidates[0].transform if res.candidates else None
+                right = best is not None and not judge_t.wrong(a, b, best)
+                out["pairs"] += 1
+                out["shared"] += shared
+                out["right_shared"] += shared and right
+                out["right_accepted"] += shared and right and verdict.accepted
+                if verdict.accepted:
+                    out["accepted"] += 1
+                    if not right and best is not None:
+                        out["false"] += 1
+                        out["gross"] += judge_t.wrong(a, b, best, gross=True)
+                        d_c, d_a = judge_t.error(a, b, best)
+                        print(f"  false accept {world} seed {seed} {a} + {b}: {d_c:.1f} cells, "
+                              f"{d_a:.1f} deg; {verdict.reason}", file=sys.stderr, flush=True)
+    return out
+
+
 def print_quality(rows: list[FleetResult]) -> None:
     print("| mode | world | seed | robots | largest | largest right | ceiling 20 % / 10 % "
           "| gross (>20 cells/10 deg) | near (3-20 cells) | accepted ever | deleted "
@@ -475,6 +516,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="instead: accepted merges per acceptance rule on the cached pair "
                         "fleets of these comma-separated seeds (tools/bench pair's cache)")
     p.add_argument("--pair-cache", type=Path, default=Path("/tmp/remmerg-bench-pair"))
+    p.add_argument("--pair-rule", action="store_true",
+                   help="instead: every pair of the fleets' final maps, the merger's best judged "
+                        "by the rule (remmerg pair's accepted): false accepts per pair")
     args = p.parse_args(argv)
     if args.pair_fleets:
         res = pair_acceptance(args.pair_cache, args.pair_fleets.split(","), args.merger)
@@ -484,6 +528,16 @@ def main(argv: list[str] | None = None) -> int:
         for rule, r in res.items():
             print(f"| {rule} | {r['pairs']} | {r['right']} | {r['false']} "
                   f"({100 * r['false'] / max(r['pairs'], 1):.1f}%) | {r['gross']} |")
+        return 0
+    if args.pair_rule:
+        r = pair_rule(args)
+        print(f"merger {args.merger}, set {args.set}, seeds {args.first_seed}-"
+              f"{args.first_seed + args.seeds - 1}{', mixed' if args.mixed else ''}\n")
+        print("| pairs | accepted | right bests accepted (pairs sharing >= 20 %) | "
+              "false accepts | of them gross |\n|---|---|---|---|---|")
+        print(f"| {r['pairs']} | {r['accepted']} | {r['right_accepted']} of {r['right_shared']} "
+              f"(best right in {r['right_shared']} of {r['shared']}) | {r['false']} "
+              f"({100 * r['false'] / max(r['pairs'], 1):.1f} %) | {r['gross']} |")
         return 0
     rows = [] if args.skip_quality else quality(args)
     print(f"merger {args.merger}, adaptive {args.adaptive}, component merging "
