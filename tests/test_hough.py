@@ -317,3 +317,42 @@ def test_projection_offsets_on_projections_shorter_than_the_highpass_window():
     np.testing.assert_allclose(_highpass(long, 11), same)
     offs = projection_offsets(np.array([0.0, 0.1, 0.2, 0.3]), np.array([0.0, 0.1, 0.2]), 0.1, highpass=11)
     assert all(np.isfinite(offs))
+
+
+def test_quarter_turns_try_every_rotation_a_quarter_turn_away_too():
+    a = plan_map(OFFICE, region=(0, 0, 7.5, 7))
+    truth = Rigid2D(1.0, -0.5, math.radians(37.0))
+    b = moved_map(OFFICE, truth, region=(3, 0, 10, 7))
+    with_q = HoughMerger(HoughParams(quarter_turns=True)).propose(a, b)
+    without = HoughMerger(HoughParams(quarter_turns=False)).propose(a, b)
+    assert with_q.stats["rotations"] == 2 * without.stats["rotations"]
+    assert_found(a, b, truth, with_q)
+    assert_found(a, b, truth, without)
+
+
+def test_coarser_lattice_option_still_finds_pairs_of_different_resolutions():
+    merger = HoughMerger(HoughParams(coarser_lattice=True))
+    a = plan_map(OFFICE, res=0.05, region=(0, 0, 7.5, 7))
+    truth = Rigid2D(-2.0, 1.0, math.radians(61.0))
+    b = moved_map(OFFICE, truth, res=0.1, region=(3, 0, 10, 7))
+    assert_found(a, b, truth, merger.propose(a, b), cells=1.5)
+    assert_found(b, a, truth.inverse(), merger.propose(b, a), cells=1.5)
+
+
+def test_on_resolution_pools_a_finer_grid_occupied_first_then_free():
+    from remmerg.local_merging.hough_grids import on_resolution
+
+    s = np.full((6, 6), UNKNOWN, np.int8)
+    s[0:3, 0:3] = FREE
+    s[1, 1] = OCCUPIED          # one wall cell in the first coarse cell
+    s[4, 4] = FREE              # one free cell in the last
+    g = OccupancyGrid.from_states(s, 0.05, Rigid2D(1.0, 2.0, 0.3))
+    pooled, lat = on_resolution(g, 0.15)
+    assert lat.shape == (2, 2) and lat.resolution == pytest.approx(0.15)
+    assert lat.origin.close_to(g.origin, dist=1e-12, angle=1e-12)
+    assert pooled.tolist() == [[OCCUPIED, UNKNOWN], [UNKNOWN, FREE]]
+    # Same resolution: the states as they are; coarser: resampled, shape scaled up.
+    same, lat_same = on_resolution(g, 0.05)
+    assert same is not None and lat_same.same_as(g.lattice)
+    up, lat_up = on_resolution(g, 0.025)
+    assert lat_up.shape == (12, 12) and up[2, 2] == OCCUPIED
