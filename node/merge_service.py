@@ -38,6 +38,11 @@ __all__ = ["MergeService", "EVENTS_IN_TREE"]
 log = logging.getLogger("remmerg.merger")
 
 EVENTS_IN_TREE = 50
+#: A state request that got no hand-over is repeated after ``period * 2**k`` s
+#: (k = 0, 1, ...), at most this many periods apart, until one arrives.
+STATE_RETRY_PERIODS = 8
+#: How many ids of dropped rejected entries the status lists (the latest ones).
+DROPPED_IN_STATUS = 100
 
 
 class MergeService:
@@ -104,10 +109,15 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         self.history_by: dict[str, list[list[Any]]] = dict(self.store.extra.get("history_by") or {})
         #: other merger -> (epoch, version) of its state we merged last; wanted: to ask for
         self.absorbed: dict[str, tuple[int, int]] = {}
-        self._want_state: dict[str, float] = {}  # merger id -> since when we want its state
+        #: merger id -> when to ask (again) for its state; asked until a hand-over arrives
+        self._want_state: dict[str, float] = {}
+        self._state_asks: dict[str, int] = {}  # merger id -> requests without a hand-over yet
         #: hand-overs that arrived inside an iteration, merged after it
         self.stashed_states: list[tuple[str, bytes]] = []
         self.handovers, self.heal_seconds = 0, 0.0
+        #: ids of rejected entries the engine dropped (a component was deleted, thesis
+        #: 3.2.2 scenario 3, or the per-pair cap of proposals), the latest ``DROPPED_IN_STATUS``
+        self.dropped: deque[str] = deque(maxlen=DROPPED_IN_STATUS)
         #: where the engine's local merges are computed (a RemoteProposer farms them
         #: out to workers); None keeps the engine's own
         self.proposer: Any = None
@@ -200,7 +210,9 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         if role == "merger":
             self.designation.on_token(node_id, what)
             if what == "put" and node_id != self.merger_id:
-                self._want_state.setdefault(node_id, float("-inf"))  # it may hold evidence
+                # it may hold evidence: ask now (again, if it was asked before it went)
+                self._want_state[node_id] = float("-inf")
+                self._state_asks.pop(node_id, None)
             return None
         if role != "robot":
             return None
@@ -303,8 +315,10 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         for e in events:
             self.events.append(_event_dict(e))
             self.attempts += e.kind == "propose"
-            if e.kind in ("accept", "delete", "reject"):
+            if e.kind in ("accept", "delete", "reject", "drop"):
                 log.info("%s", e.line())
+            if e.kind == "drop":
+                self.dropped.append(e.hypothesis)
         summary = self.engine.summary()
         changed = self._advance(summary)
         self.persist()
@@ -380,14 +394,30 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
 
     # -- partitions: the state hand-over (remmerg.node.handover) -------------------
     def state_requests(self, now: float, period: float) -> list[str]:
-        """Other mergers whose state to ask for now (at most once per ``period`` s each)."""
+        """Other mergers whose state to ask for now.
+
+        A request is repeated until a hand-over of that merger arrives
+        (:meth:`on_state`), after ``period``, ``2 * period``, ``4 * period`` ... s, at
+        most ``STATE_RETRY_PERIODS * period`` apart: one request can go unanswered
+        (sent when the other merger's token arrived but before its state
+        queryable was declared or had reached us), and a stand-by publishes no
+        tree that would ask again.
+        """
         if not self.active:
             return []
-        due = [m for m, at in self._want_state.items()
-               if m in self.mergers and now - at >= period]
+        due = [m for m, at in self._want_state.items() if m in self.mergers and now >= at]
         for m in due:
-            del self._want_state[m]  # asked; its next newer tree asks again
+            n = self._state_asks.get(m, 0)
+            self._state_asks[m] = n + 1
+            self._want_state[m] = now + period * min(2 ** n, STATE_RETRY_PERIODS)
+            (log.info if n < 3 else log.debug)("asking merger %s for its state (request %d)",
+                                                m, n + 1)
         return due
+
+    def _got_state(self, merger_id: str) -> None:
+        """A hand-over of ``merger_id`` arrived: no further request until a newer tree."""
+        self._want_state.pop(merger_id, None)
+        self._state_asks.pop(merger_id, None)
 
     def on_state(self, key: str, payload: bytes) -> bytes | None:
         """Another merger's state: merge it with ours and adopt the result.
@@ -404,6 +434,9 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
             snap, theirs = decode_handover(payload, self.fleet)
             if snap.merger_id == self.merger_id:
                 return None
+            if (snap.epoch, snap.version) <= self.absorbed.get(snap.merger_id, (-1, -1)):
+                self._got_state(snap.merger_id)  # a repeated request answered: nothing new
+                return None
             mine = engine_state(self.engine, self.merger_id, self.history_by)
             engine, history_by = merged_engine(mine, theirs,
                                                {r: m.grid for r, m in self.maps.items()},
@@ -411,7 +444,7 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         except WireFormatError as exc:
             self._bad(key, exc)
             return None
-        self._want_state.pop(snap.merger_id, None)
+        self._got_state(snap.merger_id)
         self.absorbed[snap.merger_id] = (snap.epoch, snap.version)
         self.engine, self.history_by = engine, history_by
         for robot, msg in self.maps.items():
@@ -445,6 +478,7 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 "hypotheses": len(e.tree.hypotheses), "rejected": len(e.rejected),
                 "history_total": e.history.total(), "missing_maps": e.missing_maps(),
                 "deleted": sorted(x.hyp.id for x in e.rejected if x.kind == "deleted"),
+                "dropped": list(self.dropped),
                 "handovers": self.handovers, "absorbed": sorted(self.absorbed),
                 "heal_seconds": round(self.heal_seconds, 4),
                 **({"work": self.proposer.stats()} if hasattr(self.proposer, "stats") else {})}

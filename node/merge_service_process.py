@@ -114,16 +114,19 @@ def _declare(session: Any, node: MergeService, box: Mailbox, cfg: MergeServiceCo
         if snap is not None:
             query.reply(state_key(fleet, node.merger_id), snap)
 
-    keep: list[Any] = [session.liveliness().declare_token(alive_key(fleet, "merger",
-                                                                     node.merger_id))]
+    # Subscribers and queryables first, the token last: another merger that sees the
+    # token asks for our state at once, so the state queryable is declared before
+    # (one that finds none asks again: MergeService.state_requests).
+    keep: list[Any] = [
+        session.declare_subscriber(map_key(fleet), box.on_sample),
+        session.declare_subscriber(tkey, box.on_sample),
+        session.liveliness().declare_subscriber(alive_key(fleet), box.on_liveliness, history=True),
+        session.declare_queryable(tkey, on_query),
+        session.declare_queryable(map_key(fleet), on_map_query),
+        session.declare_queryable(state_key(fleet, node.merger_id), on_state_query),
+        session.liveliness().declare_token(alive_key(fleet, "merger", node.merger_id))]
     discover(session, fleet, cfg.discover, on_token=node.on_liveliness, on_tree=node.on_tree)
-    return keep + [session.declare_subscriber(map_key(fleet), box.on_sample),
-                   session.declare_subscriber(tkey, box.on_sample),
-                   session.liveliness().declare_subscriber(alive_key(fleet), box.on_liveliness,
-                                                           history=True),
-                   session.declare_queryable(tkey, on_query),
-                   session.declare_queryable(map_key(fleet), on_map_query),
-                   session.declare_queryable(state_key(fleet, node.merger_id), on_state_query)]
+    return keep
 
 
 def run(cfg: MergeServiceConfig, *, stop: threading.Event | None = None) -> int:

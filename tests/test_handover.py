@@ -52,12 +52,35 @@ def test_the_active_merger_adopts_both_sides(maps, tmp_path):
     assert any(e["id"] == h.id and e["kind"] == DELETED for e in tree.rejected)
     assert a.absorbed == {"m-b": before["m-b"]} and a.handovers == 1
     assert a.store.snapshot is not None  # persisted before it went out
-    # the same hand-over again changes no map, hypothesis or rejected entry
+    assert a.state_requests(1e3, 1.0) == []  # taken: not asked again
+    # the same hand-over again (a repeated request answered late) is nothing new
+    epoch, version = a.epoch, a.version
+    assert a.on_state("remmerg/f/state/m-b", b.store.snapshot) is None
+    assert (a.epoch, a.version, a.handovers) == (epoch, version, 1)
+    # a newer state of the same merger is merged again; the merge is idempotent on content
+    b.version += 1
+    b.persist()
     again = decode_tree(a.on_state("remmerg/f/state/m-b", b.store.snapshot))
     assert again.summary()["hypotheses"] == tree.summary()["hypotheses"]
     assert again.rejected == tree.rejected and again.version > tree.version
     a.step(1e6)  # the engine carries on from the merged state
     assert a.engine.tree.problems() == []
+
+
+def test_a_state_request_is_repeated_until_a_hand_over_arrives(maps, tmp_path):
+    a = _side("m-a", maps, [0, 1], tmp_path)
+    b = _side("m-b", maps, [1, 2], tmp_path)
+    b.active = False  # a stand-by: it publishes no tree that would ask again
+    a.on_liveliness("remmerg/f/alive/merger/m-b", "put")
+    asked = [t for t in range(0, 40) if a.state_requests(float(t), 1.0)]
+    assert asked == [0, 1, 3, 7, 15, 23, 31, 39]  # backing off to 8 periods apart
+    a.on_liveliness("remmerg/f/alive/merger/m-b", "put")  # seen again: asked at once
+    assert a.state_requests(40.0, 1.0) == ["m-b"]
+    assert a.on_state("remmerg/f/state/m-b", b.store.snapshot) is not None
+    assert not any(a.state_requests(float(t), 1.0) for t in range(41, 100))
+    a.on_liveliness("remmerg/f/alive/merger/m-b", "delete")
+    a.on_liveliness("remmerg/f/alive/merger/m-b", "put")  # back: it may hold new evidence
+    assert a.state_requests(100.0, 1.0) == ["m-b"]
 
 
 def test_a_garbage_hand_over_is_counted_and_dropped(maps, tmp_path):

@@ -130,6 +130,23 @@ def _persisted_deleted(split: Split, name: str) -> set[str]:
     return {e.hyp.id for e in unpack_state(snap.engine).rejected if e.kind == "deleted"}
 
 
+def _kept(split: Split, want: set[str], s: dict) -> bool:
+    """Whether merger status ``s`` holds every deleted entry of ``want``, but those
+    a merger dropped by the engine's rule: a later deletion removed one of the
+    entry's components (thesis 3.2.2, scenario 3; e.g. a1's jumped map, taken in
+    after the heal, contradicts the merge under a deleted entry of side B)."""
+    dropped = {d for m in ("m-a", "m-b") for d in (split.status(m) or {}).get("dropped", [])}
+    return want <= set(s["deleted"]) | dropped
+
+
+def _why(split: Split, want: set[str]) -> str:
+    """What the mergers' statuses say, for a failed wait."""
+    keys = ("active", "mergers", "absorbed", "deleted", "dropped", "handovers", "map_versions")
+    return "\n".join([f"want {sorted(want)}"] + [
+        f"{m} {({k: s.get(k) for k in keys} if (s := split.status(m)) else None)}"
+        for m in ("m-a", "m-b")])
+
+
 def _each_half_merges_and_rejects(split: Split) -> dict[str, list[str]]:
     """Cut the link; each half's merger merges, then a robot's frame jumps and the
     merge is deleted. Returns each merger's deleted entries."""
@@ -167,8 +184,9 @@ def test_two_halves_merge_apart_and_their_trees_merge_on_heal(split: Split):
         seen_b = len(split.seen("B"))
         assert {s["merger_id"] for s in split.seen("B")[seen_b - 3:]} == {"m-b"}
         split.link()  # heal
+        want = set(deleted["m-a"]) | set(deleted["m-b"])
         a = _st(split, "m-a", lambda s: s["handovers"] >= 1 and s["active"]
-                and set(deleted["m-a"]) | set(deleted["m-b"]) <= set(s["deleted"])
+                and _kept(split, want, s)
                 and {"a0", "a1", "b0", "b1"} <= set(s["map_versions"]), STEP_S,
                 "m-a to adopt both halves' states")
         b = _st(split, "m-b", lambda s: not s["active"], 30, "m-b to step down")
@@ -193,11 +211,6 @@ def test_two_halves_merge_apart_and_their_trees_merge_on_heal(split: Split):
         raise
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known issue (session 4): in about half the runs the merger restarted behind router A "
-    "never sees the other merger's liveliness token across the re-linked routers (the other "
-    "sees it and takes its state), so both stay active and the hand-over waits; see the "
-    "closing note of session 4"))
 def test_a_merger_killed_during_the_heal_loses_nothing_it_persisted(split: Split):
     try:
         deleted = _each_half_merges_and_rejects(split)
@@ -211,20 +224,23 @@ def test_a_merger_killed_during_the_heal_loses_nothing_it_persisted(split: Split
         # Which of the two ends active depends on who sees whom first (the larger
         # id steps down when both are). What must hold either way: an active merger
         # has taken in what the other persisted, with both sides' deleted entries.
-        # (Seen in some runs: the restarted m-a, behind router A, did not see m-b's
-        # token while m-b saw m-a's and took its state; both stayed active. That is
-        # discovery across the re-linked routers, noted for the next session.)
+        # The restarted m-a usually stands by (it sees m-b's token); m-b then asks
+        # for its state as soon as it sees m-a's token, and again until it gets it.
         want = persisted | set(deleted["m-b"])
 
         def holds_both() -> dict | None:
             for m, other in (("m-a", "m-b"), ("m-b", "m-a")):
                 s = split.status(m)
-                if (s and s["active"] and other in s["absorbed"] and want <= set(s["deleted"])
+                if (s and s["active"] and other in s["absorbed"] and _kept(split, want, s)
                         and {"a0", "a1", "b0", "b1"} <= set(s["map_versions"])):
                     return s
             return None
 
-        s = wait_for(holds_both, STEP_S, "an active merger holding both sides' persisted state")
+        try:
+            s = wait_for(holds_both, STEP_S, "an active merger holding both sides' persisted state")
+        except AssertionError:
+            print(_why(split, want))
+            raise
         assert s["active"]
     except AssertionError:
         print(split.text())
