@@ -11,7 +11,8 @@ may be lost, so:
   down with);
 * an active merger that sees another merger -- a tree of another id newer than
   the state it last took from it, or its liveliness token -- asks for that
-  state, merges it with its own (:func:`remmerg.global_merging.state_merge.merge_states`,
+  state (again, backing off, until it arrives:
+  :meth:`~remmerg.node.merge_service.MergeService.state_requests`), merges it with its own (:func:`remmerg.global_merging.state_merge.merge_states`,
   contested hypotheses settled by EvaLIM on the newest maps it holds), adopts
   the result, persists it and publishes a tree at once: it holds every map of
   both sides, with a version above both sides' and a new epoch.
