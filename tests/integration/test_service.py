@@ -17,7 +17,7 @@ from collections.abc import Iterator
 import msgpack
 import numpy as np
 import pytest
-from remmerg.node.session import Mailbox, ZenohOptions, open_session, query_latest
+from remmerg.node.session import Mailbox, ZenohOptions, open_session, publisher, query_latest
 
 from remmerg.codec.keys import alive_key, map_key, tree_key
 from remmerg.codec.wire import decode_map, decode_tree, encode_map
@@ -112,8 +112,10 @@ def test_thousand_malformed_messages_change_nothing(fleet: Fleet, probe):
     before_m, before_r = fleet.status("merger"), fleet.status("r0")
     tree_before = _query_tree(session, fleet)
     rng = random.Random(7)
-    pub_map = session.declare_publisher(map_key(fleet.fleet, "r0"))
-    pub_tree = session.declare_publisher(tree_key(fleet.fleet))
+    # BLOCK congestion control (the nodes' own publishers): the default DROP lost
+    # one message of 2001 under load, and the count below is exact.
+    pub_map = publisher(session, map_key(fleet.fleet, "r0"))
+    pub_tree = publisher(session, tree_key(fleet.fleet))
     for i in range(1000):
         pub_map.put(_garbage(i, rng))
         pub_tree.put(_garbage(i + 1, rng))
