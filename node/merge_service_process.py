@@ -49,6 +49,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from remmerg.tools.common import D_MAX_HELP
+
 from remmerg.codec.keys import alive_key, map_key, state_key, tree_key
 
 from .common import NodeUsageError, chunk_arg, run_cli, setup_logging, stop_on_signals
@@ -228,7 +230,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="state file, written atomically after every iteration and resumed from")
     p.add_argument("--t-max", type=float, default=1.0, help="time budget of one iteration (s)")
     p.add_argument("--hset", type=int, default=16)
-    p.add_argument("--dmax", type=int, default=2)
+    p.add_argument("--dmax", type=int, default=2, help=D_MAX_HELP + " (default 2)")
     p.add_argument("--threshold", type=float, default=0.95)
     p.add_argument("--adaptive", action="store_true", help="adaptive threshold (thesis table 5.6)")
     p.add_argument("--merger", default="hough", help="local merger: hough, features, correlation, auto")

@@ -9,7 +9,13 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from remmerg.local_merging.evalim import PairEvaluator, distance_grid, evalim
+from remmerg.local_merging.evalim import (
+    MIN_RULE_CELL,
+    PairEvaluator,
+    distance_grid,
+    evalim,
+    rule_cell,
+)
 from remmerg.maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, warp_array
 from remmerg.maps.transform import Rigid2D
 
@@ -264,6 +270,35 @@ def test_the_distance_tolerance_counts_cells_of_the_coarser_map() -> None:
     g_coarse = OccupancyGrid.from_states(shifted[::2, ::2], 0.1)
     assert evalim(g_fine, g_coarse, Rigid2D.identity(), **NO_MIN).score >= 0.99
     assert evalim(g_fine, g_shift, Rigid2D.identity(), **NO_MIN).score < 0.9
+
+
+def test_the_distance_tolerance_never_counts_cells_finer_than_5_cm() -> None:
+    """The same walls, 0.09 m off, mapped at 0.05 m and at 0.03 m: both within the
+    tolerance of d_max 2 (0.1 m), whatever grid the robots chose (issue 13)."""
+    def walls(res: float, shift_m: float) -> OccupancyGrid:
+        n = int(round(4.0 / res))
+        s = np.full((n, n), F, np.int8)
+        for y in (0.5, 3.0):
+            s[int(round((y + shift_m) / res)), :] = O
+        s[:, int(round(1.0 / res))] = O
+        return OccupancyGrid.from_states(s, res)
+
+    for res in (0.05, 0.03):
+        assert evalim(walls(res, 0.0), walls(res, 0.09), Rigid2D.identity(), **NO_MIN).score >= 0.99
+    assert PairEvaluator(walls(0.03, 0.0), walls(0.03, 0.0)).d_max == 3  # 2 x 0.05 m / 0.03 m
+    assert PairEvaluator(walls(0.05, 0.0), walls(0.05, 0.0)).d_max == 2
+    assert rule_cell(0.03) == MIN_RULE_CELL and rule_cell(0.03, 0.1) == 0.1
+    # d_max 0 is still direct cell comparison at any resolution.
+    assert PairEvaluator(walls(0.03, 0.0), walls(0.03, 0.0), d_max=0).d_max == 0
+
+
+def test_the_dmax_help_names_the_smallest_cell() -> None:
+    from remmerg.tools.common import D_MAX_HELP
+
+    assert f"{MIN_RULE_CELL:g} m" in D_MAX_HELP
+    from remmerg.tools.judging import MIN_CELL
+
+    assert MIN_CELL == MIN_RULE_CELL  # the benchmarks judge errors in the rule's unit
 
 
 def test_cached_evaluator_equals_one_shot() -> None:

@@ -12,7 +12,14 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from remmerg.tools.common import ArgumentParser, UsageError, check_map_file, cli_entry, print_json
+from remmerg.tools.common import (
+    D_MAX_HELP,
+    ArgumentParser,
+    UsageError,
+    check_map_file,
+    cli_entry,
+    print_json,
+)
 
 from remmerg.local_merging.evalim import (
     DEFAULT_D_MAX,
@@ -62,8 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--y", type=float, required=True, help="translation y in metres")
     p.add_argument("--yaw", type=float, required=True, help="rotation in radians (counter-clockwise)")
     p.add_argument("--dmax", type=int, default=DEFAULT_D_MAX, metavar="D",
-                   help=f"distance tolerance in cells of the finer map; 0 compares cells "
-                        f"directly (default {DEFAULT_D_MAX})")
+                   help=f"{D_MAX_HELP}; 0 compares cells directly (default {DEFAULT_D_MAX})")
     p.add_argument("--wocc", type=float, default=DEFAULT_W_OCC, metavar="W",
                    help=f"weight of the occupied similarity, in [0, 1] (default {DEFAULT_W_OCC})")
     p.add_argument("--min-overlap", type=int, default=DEFAULT_MIN_OVERLAP, metavar="N",

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from remmerg.tools.common import (
+    D_MAX_HELP,
     ArgumentParser,
     UsageError,
     add_guard_options,
@@ -106,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hset", type=int, default=DEFAULT_HSET, metavar="N",
                    help=f"candidates per local merge (default {DEFAULT_HSET})")
     p.add_argument("--dmax", type=int, default=DEFAULT_D_MAX, metavar="D",
-                   help=f"EvaLIM distance tolerance in cells (default {DEFAULT_D_MAX})")
+                   help=f"{D_MAX_HELP} (default {DEFAULT_D_MAX})")
     p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, metavar="H",
                    help=f"confirmation threshold hval_min in [0, 1] (default {DEFAULT_THRESHOLD})")
     p.add_argument("--adaptive", action="store_true",

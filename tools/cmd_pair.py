@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from remmerg.tools.common import (
+    D_MAX_HELP,
     ArgumentParser,
     UsageError,
     add_guard_options,
@@ -108,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hset", type=int, default=DEFAULT_HSET, metavar="N",
                    help=f"candidates to return, at most (default {DEFAULT_HSET})")
     p.add_argument("--dmax", type=int, default=DEFAULT_D_MAX, metavar="D",
-                   help=f"EvaLIM distance tolerance in cells of the finer map (default {DEFAULT_D_MAX})")
+                   help=f"{D_MAX_HELP} (default {DEFAULT_D_MAX})")
     p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, metavar="H",
                    help=f"accept when the best score is >= H, in [0, 1] (default {DEFAULT_THRESHOLD})")
     add_guard_options(p)

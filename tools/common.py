@@ -21,6 +21,11 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 
+#: ``--dmax``'s help (the unit is :func:`remmerg.local_merging.evalim.rule_cell`;
+#: the figure is its MIN_RULE_CELL, checked by the tests; not imported here, to keep
+#: every command's start-up light).
+D_MAX_HELP = "EvaLIM distance tolerance in cells of the coarser map, never cells under 0.05 m"
+
 __all__ = ["ArgumentParser", "add_guard_options", "check_guard_options", "cli_entry", "shared_maps", "print_json", "progress", "UsageError",
            "check_out_dir", "check_map_file", "write_trinary"]
 

@@ -20,6 +20,11 @@ __all__ = ["GROSS", "Judge", "centroid", "error", "largest_connected"]
 #: Beyond this many cells or degrees a merge is wrong ("gross"), as opposed to a
 #: few cells of the robots' own odometry drift.
 GROSS = (20.0, 10.0)
+#: Errors count cells of the right map, but never cells finer than this (metres):
+#: the unit of the acceptance rule's own distances (``remmerg.local_merging.evalim.
+#: MIN_RULE_CELL``), so that "3 cells" means the same on a 0.03 m map as on a
+#: 0.05 m one.
+MIN_CELL = 0.05
 
 
 def centroid(grid: OccupancyGrid) -> np.ndarray:
@@ -41,7 +46,7 @@ class Judge:
     def __init__(self, fleet: Any, tol_cells: float, tol_deg: float) -> None:
         self.truth = fleet.truth
         self.centre = {n: centroid(g) for n, g in fleet.maps.items()}
-        self.res = {n: g.resolution for n, g in fleet.maps.items()}
+        self.res = {n: max(g.resolution, MIN_CELL) for n, g in fleet.maps.items()}
         self.tol = (tol_cells, tol_deg)
 
     def error(self, left_map: str, right_map: str, t: Rigid2D) -> tuple[float, float]:

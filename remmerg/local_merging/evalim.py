@@ -173,6 +173,21 @@ def _ratio(sim: int, total: int) -> float:
     return sim / total if total > 0 else 0.0
 
 
+#: The rule's distances -- EvaLIM's ``d_max``, a rival's distance, the steps of a
+#: refinement -- count cells of the coarser map, but never cells finer than this
+#: (metres). How far two maps of one place disagree is set by the robots' sensors
+#: and odometry, not by the grid a user chose: at the thesis's d_max 2, a 0.03 m
+#: map would otherwise be allowed 6 cm where a 0.05 m one is allowed 10 cm, and
+#: its merges refused for the drift a 0.05 m map of the same run is forgiven.
+MIN_RULE_CELL = 0.05
+
+
+def rule_cell(*resolutions: float) -> float:
+    """Metres per cell of the rule's distances for maps of these resolutions:
+    the coarsest, or :data:`MIN_RULE_CELL` if that is finer."""
+    return max(max(resolutions), MIN_RULE_CELL)
+
+
 class PairEvaluator:
     """EvaLIM for one pair of maps and many candidate transforms.
 
@@ -186,8 +201,9 @@ class PairEvaluator:
         The two maps. A transform passed to :meth:`evaluate` maps ``b``'s world
         frame into ``a``'s.
     d_max
-        Distance threshold in cells of the coarser map (counted on the finer
-        lattice, where the maps are compared); 0 is direct cell comparison.
+        Distance threshold in cells of the coarser map, of at least
+        :data:`MIN_RULE_CELL` (counted on the finer lattice, where the maps are
+        compared); 0 is direct cell comparison.
     w_occ
         Weight of the occupied similarity, in [0, 1].
     min_overlap, min_overlap_fraction
@@ -215,7 +231,8 @@ class PairEvaluator:
         # resolutions are compared on the finer lattice, where a coarse map's wall
         # is several cells thick and its position uncertain by one coarse cell, so
         # a tolerance in fine cells would punish the coarse map for its resolution.
-        self.d_max = int(round(int(d_max) * max(a.resolution, b.resolution)
+        # (And never cells finer than MIN_RULE_CELL: see rule_cell.)
+        self.d_max = int(round(int(d_max) * rule_cell(a.resolution, b.resolution)
                                / min(a.resolution, b.resolution)))
         self.w_occ = float(w_occ)
         self.min_overlap = int(min_overlap)

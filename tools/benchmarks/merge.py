@@ -123,14 +123,15 @@ FLEET_CACHE = Path("/tmp/remmerg-bench-fleets")
 
 
 def fleet_for(world: str, robots: int, seed: int, duration: float, stages: int,
-              mixed: bool = False) -> Any:
+              mixed: bool = False, resolution: float | None = None) -> Any:
     """The dataset fleet of ``world`` (cached on disk: simulating one takes seconds);
-    ``mixed``: robots of ``tools.dataset.MIXED_PROFILES`` in turn."""
+    ``mixed``: robots of ``tools.dataset.MIXED_PROFILES`` in turn; ``resolution``:
+    the robots' maps at this resolution (None: the world's)."""
     import pickle
 
     from remmerg.tools.dataset import MIXED_PROFILES, make_fleet
 
-    tag = "_mixed" if mixed else ""
+    tag = ("_mixed" if mixed else "") + (f"_res{resolution:g}" if resolution else "")
     # Pickles name their classes' modules: one cache per package layout.
     layout = OccupancyGrid.__module__.replace(".", "-")
     path = FLEET_CACHE / layout / f"{world}_r{robots}_s{seed}_d{duration:.0f}_st{stages}{tag}.pkl"
@@ -140,7 +141,7 @@ def fleet_for(world: str, robots: int, seed: int, duration: float, stages: int,
             return pickle.load(f)
     grid = read_map(next((MAPS / world).glob("*.yaml")), require_known=True)
     fleet = make_fleet(grid, robots, seed=seed, duration=duration, stages=stages,
-                       profiles=MIXED_PROFILES if mixed else None)
+                       resolution=resolution, profiles=MIXED_PROFILES if mixed else None)
     fleet.world = None  # the world is re-read when needed; keep the cache small
     tmp = path.with_suffix(".tmp")
     with tmp.open("wb") as f:
@@ -180,7 +181,7 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace,
               final: bool = False) -> FleetResult:
     """One fleet merged by the engine: its staged maps (``final`` False) or only its
     final maps, fed once (as ``remmerg merge final/*.yaml``)."""
-    fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.mixed)
+    fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.mixed, args.resolution)
     judge = Judge(fleet, args.tol_cells, args.tol_deg)
     params = engine_params(args, seed)
     eng = Engine(params)
@@ -253,7 +254,7 @@ def quality(args: argparse.Namespace) -> list[FleetResult]:
     jobs = [(w, r, s, args, f) for f in modes for w, r, s in fleet_specs(args)]
     # Simulate (and cache) the fleets first, one process each.
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        list(pool.map(fleet_for, *zip(*[(w, r, s, args.duration, args.stages, args.mixed)
+        list(pool.map(fleet_for, *zip(*[(w, r, s, args.duration, args.stages, args.mixed, args.resolution)
                                          for w, r, s in fleet_specs(args)], strict=True)))
         out = []
         for r in pool.map(_run_one, jobs):
@@ -388,7 +389,7 @@ def pair_rule(args: argparse.Namespace) -> dict[str, int]:
 
     out = dict(pairs=0, accepted=0, shared=0, right_shared=0, right_accepted=0, false=0, gross=0)
     for world, robots, seed in fleet_specs(args):
-        fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.mixed)
+        fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.mixed, args.resolution)
         params = engine_params(args, seed)
         opts, rule = params.merge_options(), params.accept_rule(params.threshold)
         judge_t = Judge(fleet, args.tol_cells, args.tol_deg)
@@ -467,6 +468,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mixed", action="store_true",
                    help="fleets mixing sensors, ranges, noise and resolutions "
                         "(tools.dataset.MIXED_PROFILES) instead of one short-range sensor")
+    p.add_argument("--resolution", type=float, default=None, metavar="M",
+                   help="the robots map at M metres per cell (default: the world's); the same "
+                        "fleets at another scale, e.g. 0.03, test that the rule is scale-correct")
     p.add_argument("--min-robots", type=int, default=3)
     p.add_argument("--max-robots", type=int, default=7)
     p.add_argument("--jobs", type=int, default=2, help="fleets merged in parallel (default 2)")
