@@ -283,3 +283,21 @@ def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="target"):
         distance_grid(np.zeros((2, 2), np.int8), UNKNOWN)
     assert Lattice((3, 16), 0.1).same_as(g.lattice)
+
+
+def test_frozen_pairs_share_one_evaluator() -> None:
+    from remmerg.local_merging.local_merger import MergeOptions
+
+    s = np.full((30, 30), FREE, np.int8)
+    s[10, 5:25] = OCCUPIED
+    a, b = OccupancyGrid.from_states(s, 0.1), OccupancyGrid.from_states(s, 0.1)
+    opts = MergeOptions()
+    assert opts.evaluator(a, b) is not opts.evaluator(a, b)  # writable grids: one each
+    a.freeze(), b.freeze()
+    ev = opts.evaluator(a, b)
+    assert opts.evaluator(a, b) is ev and MergeOptions(hset=3).evaluator(a, b) is ev
+    assert MergeOptions(d_max=1).evaluator(a, b) is not ev  # other EvaLIM options
+    assert opts.evaluator(b, a) is not ev
+    fresh = PairEvaluator(a, b)
+    t = Rigid2D(0.02, -0.01, 0.01)
+    assert ev.evaluate(t) == fresh.evaluate(t)

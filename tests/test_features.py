@@ -174,3 +174,18 @@ def test_map_view_resamples_coarser_map_and_keeps_world_positions() -> None:
     assert len(rows) == 16
     centre = v.lattice.cell_to_world(rows.mean(), cols.mean())
     np.testing.assert_allclose(centre, g.lattice.cell_to_world(4.5, 4.5), atol=1e-9)
+
+
+def test_inlier_counts_match_the_full_residual_table() -> None:
+    from remmerg.local_merging.features import _inlier_counts, _residuals
+
+    rng = np.random.default_rng(3)
+    for h, n in ((1, 1), (5, 40), (130, 77), (64, 300)):
+        hyp = rng.normal(size=(h, 3)) * (1.0, 3.0, 3.0)
+        pa, pb = rng.uniform(0, 5, (n, 2)), rng.uniform(0, 5, (n, 2))
+        c, s = np.cos(hyp[:, :1]), np.sin(hyp[:, :1])
+        x = c * pb[None, :, 0] - s * pb[None, :, 1] + hyp[:, 1:2] - pa[None, :, 0]
+        y = s * pb[None, :, 0] + c * pb[None, :, 1] + hyp[:, 2:3] - pa[None, :, 1]
+        assert np.array_equal(_residuals(hyp, pa, pb), x * x + y * y)
+        assert np.array_equal(_inlier_counts(hyp, pa, pb, 4.0, chunk=16),
+                              (x * x + y * y < 4.0).sum(axis=1))

@@ -101,3 +101,30 @@ def test_known_bbox_copy_and_empty() -> None:
 def test_invalid_grids(make, problem: str) -> None:
     with pytest.raises(MapFormatError, match=problem):
         make()
+
+
+def test_frozen_grid_computes_its_states_once() -> None:
+    s = np.full((5, 6), UNKNOWN, np.int8)
+    s[1:4, 1:5] = FREE
+    s[2, 2] = OCCUPIED
+    g = OccupancyGrid.from_states(s, 0.1)
+    assert not g.frozen and g.states() is not g.states()  # recomputed while writable
+    assert g.freeze() is g and g.frozen
+    first = g.states()
+    assert first is g.states() and np.array_equal(first, s)
+    with pytest.raises(ValueError):
+        first[0, 0] = OCCUPIED  # shared: read-only
+    with pytest.raises(ValueError):
+        g.logodds[0, 0] = 5.0
+    g.occupied_thresh = 0.95  # a changed threshold is not served from the cache
+    assert g.states() is not first
+
+
+def test_pickled_frozen_grid_drops_the_cache() -> None:
+    import pickle
+
+    g = OccupancyGrid.from_states(np.array([[OCCUPIED, FREE], [UNKNOWN, FREE]], np.int8), 0.1).freeze()
+    g.states()
+    back = pickle.loads(pickle.dumps(g))
+    assert back._states is None and np.array_equal(back.states(), g.states())
+    assert back.logodds.flags.writeable  # a copy, writable again

@@ -146,8 +146,9 @@ def run(config: PairConfig) -> tuple[MergeResult, Verdict]:
         if not config.quiet:
             print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
 
-    a = read_map(check_map_file(config.map_a), require_known=True)
-    b = read_map(check_map_file(config.map_b), require_known=True)
+    # Frozen: the mergers and the rule then share each map's tri-state view.
+    a = read_map(check_map_file(config.map_a), require_known=True).freeze()
+    b = read_map(check_map_file(config.map_b), require_known=True).freeze()
     say(f"A {config.map_a.name} {a.shape[1]}x{a.shape[0]} cells @ {a.resolution} m; "
         f"B {config.map_b.name} {b.shape[1]}x{b.shape[0]} cells @ {b.resolution} m; "
         f"merger {config.merger}")

@@ -53,9 +53,33 @@ def _residuals(hyp: NDArray[np.float64], pa: NDArray[np.float64],
                pb: NDArray[np.float64]) -> NDArray[np.float64]:
     """Squared residuals (H, N) of H rigid hypotheses (H, 3) = (theta, tx, ty) on N matches."""
     c, s = np.cos(hyp[:, :1]), np.sin(hyp[:, :1])
-    x = c * pb[None, :, 0] - s * pb[None, :, 1] + hyp[:, 1:2] - pa[None, :, 0]
-    y = s * pb[None, :, 0] + c * pb[None, :, 1] + hyp[:, 2:3] - pa[None, :, 1]
-    return np.asarray(x * x + y * y)
+    bx, by, ax, ay = pb[None, :, 0], pb[None, :, 1], pa[None, :, 0], pa[None, :, 1]
+    # x = c bx - s by + tx - ax and y = s bx + c by + ty - ay, in that order of
+    # operations (the same floats as the plain expressions), in place.
+    tmp = np.multiply(s, by)
+    x = np.multiply(c, bx)
+    x -= tmp
+    x += hyp[:, 1:2]
+    x -= ax
+    y = np.multiply(s, bx, out=tmp)
+    y += np.multiply(c, by)
+    y += hyp[:, 2:3]
+    y -= ay
+    x *= x
+    y *= y
+    x += y
+    return x
+
+
+def _inlier_counts(hyp: NDArray[np.float64], pa: NDArray[np.float64], pb: NDArray[np.float64],
+                   tol2: float, chunk: int = 64) -> NDArray[np.int64]:
+    """Matches with a squared residual below ``tol2``, per hypothesis: the counts of
+    ``(_residuals(hyp, pa, pb) < tol2).sum(axis=1)``, computed ``chunk`` hypotheses
+    at a time (same floats; the temporaries stay in cache)."""
+    out = np.empty(len(hyp), np.int64)
+    for i in range(0, len(hyp), chunk):
+        out[i:i + chunk] = np.count_nonzero(_residuals(hyp[i:i + chunk], pa, pb) < tol2, axis=1)
+    return out
 
 
 def _hypotheses(pa: NDArray[np.float64], pb: NDArray[np.float64], rng: np.random.Generator,
@@ -94,7 +118,7 @@ def rigid_ransac(pa: NDArray[np.float64], pb: NDArray[np.float64], rng: np.rando
         hyp = _hypotheses(a, b, rng, iterations, tol)
         if len(hyp) == 0:
             break
-        counts = (_residuals(hyp, a, b) < tol * tol).sum(axis=1)
+        counts = _inlier_counts(hyp, a, b, tol * tol)
         k = int(np.argmax(counts))
         inl = _residuals(hyp[k:k + 1], a, b)[0] < tol * tol
         if inl.sum() < min_inliers:

@@ -13,7 +13,9 @@ returns the best ``hset``, best first.
 from __future__ import annotations
 
 import math
+import threading
 from abc import ABC, abstractmethod
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, fields, replace
 
@@ -70,9 +72,45 @@ class MergeOptions:
             raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
 
     def evaluator(self, a: OccupancyGrid, b: OccupancyGrid) -> PairEvaluator:
-        """An EvaLIM evaluator for the pair with these options."""
+        """An EvaLIM evaluator for the pair with these options.
+
+        For two frozen grids (:meth:`OccupancyGrid.freeze`) the evaluator is
+        shared: a one-shot merge (``remmerg pair``) otherwise builds the same one
+        in each merger and in the acceptance rule. Evaluators never change once
+        built, so sharing one gives the same scores.
+        """
+        if not (a.frozen and b.frozen):
+            return self._new_evaluator(a, b)
+        key = (id(a), id(b), _grid_key(a), _grid_key(b), self.d_max, self.w_occ,
+               self.min_overlap, self.min_overlap_fraction)
+        with _SHARED_LOCK:
+            hit = _SHARED.get(key)
+            if hit is not None and hit[0] is a and hit[1] is b:
+                _SHARED.move_to_end(key)
+                return hit[2]
+        ev = self._new_evaluator(a, b)
+        with _SHARED_LOCK:
+            _SHARED[key] = (a, b, ev)
+            while len(_SHARED) > SHARED_EVALUATORS:
+                _SHARED.popitem(last=False)
+        return ev
+
+    def _new_evaluator(self, a: OccupancyGrid, b: OccupancyGrid) -> PairEvaluator:
         return PairEvaluator(a, b, d_max=self.d_max, w_occ=self.w_occ, min_overlap=self.min_overlap,
                              min_overlap_fraction=self.min_overlap_fraction)
+
+
+#: Evaluators kept for pairs of frozen grids (most recent first out last); each
+#: entry holds its two grids, so an id is not reused while it is kept.
+SHARED_EVALUATORS = 4
+_SHARED: OrderedDict[tuple[object, ...], tuple[OccupancyGrid, OccupancyGrid, PairEvaluator]] = \
+    OrderedDict()
+_SHARED_LOCK = threading.Lock()
+
+
+def _grid_key(g: OccupancyGrid) -> tuple[object, ...]:
+    """What an evaluator depends on besides a frozen grid's cells."""
+    return (id(g.logodds), g.lattice, g.occupied_thresh, g.free_thresh)
 
 
 @dataclass(frozen=True, slots=True)

@@ -144,7 +144,7 @@ class OccupancyGrid:
         occupied when p > occupied_thresh, free when p < free_thresh).
     """
 
-    __slots__ = ("logodds", "lattice", "occupied_thresh", "free_thresh")
+    __slots__ = ("logodds", "lattice", "occupied_thresh", "free_thresh", "_states")
 
     def __init__(
         self,
@@ -171,6 +171,19 @@ class OccupancyGrid:
         self.lattice = Lattice(arr.shape, resolution, origin or Rigid2D.identity())
         self.occupied_thresh = float(occupied_thresh)
         self.free_thresh = float(free_thresh)
+        #: (log-odds array, thresholds, tri-state) of a frozen grid (:meth:`freeze`).
+        self._states: tuple[NDArray[np.float32], float, float, NDArray[np.int8]] | None = None
+
+    _FIELDS = ("logodds", "lattice", "occupied_thresh", "free_thresh")
+
+    def __getstate__(self) -> tuple[None, dict[str, object]]:
+        # Pickles (and copies) carry the cells, not the tri-state cache.
+        return None, {k: getattr(self, k) for k in self._FIELDS}
+
+    def __setstate__(self, state: tuple[None, dict[str, object]]) -> None:
+        for k, v in state[1].items():
+            object.__setattr__(self, k, v)
+        self._states = None
 
     # -- constructors -------------------------------------------------------
     @classmethod
@@ -213,9 +226,40 @@ class OccupancyGrid:
     def free_logodds(self) -> float:
         return logit_clamped(self.free_thresh)
 
+    def freeze(self) -> OccupancyGrid:
+        """Make the cells read-only (this grid's own array) and return the grid.
+
+        A frozen grid computes its tri-state view once (:meth:`states` then returns
+        the same read-only array): a one-shot merge such as ``remmerg pair`` asks
+        for it many times. Unfrozen grids recompute it on every call, as before.
+        """
+        if self.logodds.flags.owndata:
+            self.logodds.setflags(write=False)
+        return self
+
+    @property
+    def frozen(self) -> bool:
+        """Whether the cells are read-only (:meth:`freeze`): results derived from
+        them may be kept as long as the grid's lattice and thresholds stay."""
+        lo = self.logodds
+        return not lo.flags.writeable and lo.flags.owndata
+
     def states(self) -> NDArray[np.int8]:
-        """Tri-state view: int8 array of OCCUPIED / FREE / UNKNOWN."""
-        return states_from_logodds(self.logodds, self.occupied_logodds(), self.free_logodds())
+        """Tri-state view: int8 array of OCCUPIED / FREE / UNKNOWN.
+
+        Of a frozen grid (:meth:`freeze`), one read-only array computed once.
+        """
+        lo = self.logodds
+        frozen = self.frozen
+        got = getattr(self, "_states", None)
+        if frozen and got is not None and got[0] is lo and got[1] == self.occupied_thresh \
+                and got[2] == self.free_thresh:
+            return got[3]
+        out = states_from_logodds(lo, self.occupied_logodds(), self.free_logodds())
+        if frozen:
+            out.setflags(write=False)
+            self._states = (lo, self.occupied_thresh, self.free_thresh, out)
+        return out
 
     def probabilities(self) -> NDArray[np.float32]:
         """Occupancy probability of each cell."""
