@@ -189,3 +189,12 @@ def test_inlier_counts_match_the_full_residual_table() -> None:
         assert np.array_equal(_residuals(hyp, pa, pb), x * x + y * y)
         assert np.array_equal(_inlier_counts(hyp, pa, pb, 4.0, chunk=16),
                               (x * x + y * y < 4.0).sum(axis=1))
+
+
+def test_block_any_is_the_blockwise_any() -> None:
+    from remmerg.local_merging.views import block_any
+
+    rng = np.random.default_rng(5)
+    for f in (1, 2, 3):
+        m = rng.random((6 * f, 5 * f)) < 0.1
+        assert np.array_equal(block_any(m, f), m.reshape(6, f, 5, f).any(axis=(1, 3)))

@@ -197,7 +197,17 @@ def format_result(result: MergeResult, verdict: Verdict) -> str:
 @cli_entry(PROG)
 def main(argv: list[str] | None = None) -> int:
     config = parse_config(argv)
-    result, verdict = run(config)
+    import cv2
+
+    # OpenCV on the calling thread: the second opinion's thread is the parallel
+    # part, and OpenCV's own pool only adds CPU time on a busy machine (the
+    # results do not depend on it). Restored for in-process callers.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        result, verdict = run(config)
+    finally:
+        cv2.setNumThreads(threads)
     if config.json:
         print_json(to_json(result, verdict))
     else:

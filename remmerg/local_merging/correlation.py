@@ -30,7 +30,7 @@ from ..maps.transform import Rigid2D
 from .evalim import EvalResult
 from .local_merger import Candidate, LocalMerger, MergeOptions, MergeResult, register_merger
 from .refinement import WallIcp, polish
-from .views import MapView, pair_views
+from .views import MapView, block_any, pair_views
 
 __all__ = ["CorrelationMerger", "sharpen", "sharpen_kept", "wall_field"]
 
@@ -46,7 +46,7 @@ def _pool(mask: NDArray[np.bool_], f: int) -> NDArray[np.bool_]:
     hp, wp = -(-h // f) * f, -(-w // f) * f
     padded = np.zeros((hp, wp), bool)
     padded[:h, :w] = mask
-    return np.asarray(padded.reshape(hp // f, f, wp // f, f).any(axis=(1, 3)))
+    return block_any(padded, f)
 
 
 def wall_field(occupied: NDArray[np.bool_], known: NDArray[np.bool_],

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from ..maps.grid import FREE, OCCUPIED, UNKNOWN, Lattice, OccupancyGrid, mask_bbox, warp_array
 from ..maps.transform import Rigid2D
 
-__all__ = ["MapView", "map_view", "pair_views", "pool_view", "world_transform"]
+__all__ = ["MapView", "block_any", "map_view", "pair_views", "pool_view", "world_transform"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,6 +60,21 @@ def pair_views(a: OccupancyGrid, b: OccupancyGrid) -> tuple[MapView, MapView] | 
     return None if va is None or vb is None else (va, vb)
 
 
+def block_any(mask: NDArray[np.bool_], f: int) -> NDArray[np.bool_]:
+    """``any()`` over the f x f blocks of a mask whose sides are multiples of ``f``.
+
+    The same as ``mask.reshape(h // f, f, w // f, f).any(axis=(1, 3))``, as ORs of
+    strided slices (numpy's reduction over two inner axes is ~10x slower).
+    """
+    cols = mask[:, 0::f].copy()
+    for k in range(1, f):
+        cols |= mask[:, k::f]
+    out = cols[0::f].copy()
+    for k in range(1, f):
+        out |= cols[k::f]
+    return out
+
+
 def pool_view(view: MapView, f: int) -> MapView:
     """``view`` f times coarser: a cell is occupied if any of its f x f cells is, else
     free if any is free, else unknown (thin walls survive)."""
@@ -69,10 +84,9 @@ def pool_view(view: MapView, f: int) -> MapView:
     hp, wp = -(-h // f) * f, -(-w // f) * f
     padded = np.full((hp, wp), UNKNOWN, np.int8)
     padded[:h, :w] = view.states
-    blocks = padded.reshape(hp // f, f, wp // f, f)
     out = np.full((hp // f, wp // f), UNKNOWN, np.int8)
-    out[(blocks == FREE).any(axis=(1, 3))] = FREE
-    out[(blocks == OCCUPIED).any(axis=(1, 3))] = OCCUPIED
+    out[block_any(padded == FREE, f)] = FREE
+    out[block_any(padded == OCCUPIED, f)] = OCCUPIED
     lat = Lattice(out.shape, view.lattice.resolution * f, view.lattice.origin)
     return MapView(out, lat)
 
