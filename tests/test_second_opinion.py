@@ -28,3 +28,28 @@ def test_ahead_gives_the_same_verdict_and_restores_the_registry():
     assert early == plain
     assert other.candidates == get_merger("hough").propose(b, a, (), opts).candidates
     assert merger_factory("hough") is before
+
+
+def test_a_slot_not_started_is_computed_by_its_caller():
+    from remmerg.tools.second_opinion import _Slot
+
+    from remmerg.local_merging.local_merger import MergeResult
+
+    fresh = _Slot()
+    assert fresh.take() is None and not fresh.start()  # claimed by the caller: the thread skips it
+    done = _Slot()
+    assert done.start()
+    done.finish(MergeResult((), "x"))
+    assert done.take() == MergeResult((), "x")
+    failed = _Slot()
+    assert failed.start()
+    failed.finish(None, ValueError("boom"))
+    try:
+        failed.take()
+    except ValueError as exc:
+        assert str(exc) == "boom"
+    else:
+        raise AssertionError("the thread's exception is re-raised")
+    gone = _Slot()
+    gone.cancel()
+    assert gone.take() is None and not gone.start()

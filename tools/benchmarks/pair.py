@@ -354,6 +354,12 @@ def parse_config(argv: list[str] | None) -> BenchConfig:
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write all rows as JSON")
     p.add_argument("--process", action="store_true",
                    help="only time `remmerg pair` and the baseline as processes, side by side")
+    p.add_argument("--breakdown", action="store_true",
+                   help="with --process: also time the parts of a remmerg pair process "
+                        "(interpreter, start-up and reading, the rule without its second opinion)")
+    p.add_argument("--no-pyc", action="store_true",
+                   help="with --process: children compile the sources on every start "
+                        "(PYTHONDONTWRITEBYTECODE, no __pycache__) instead of using bytecode")
     p.add_argument("--quick", action="store_true",
                    help="1 seed, 3 robots, 200 s, timing on 3 maps at 250 and 1000 cells")
     a = p.parse_args(argv)
@@ -389,11 +395,13 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     if "--process" in args:  # remmerg pair as a process beside the baseline as one
         args.remove("--process")
+        pyc, breakdown = "--no-pyc" not in args, "--breakdown" in args
+        args = [a for a in args if a not in ("--no-pyc", "--breakdown")]
         cfg = parse_config(args)
         from remmerg.tools.benchmarks.pair_process import process_rows, process_table
 
         sizes = cfg.sizes if "--sizes" in args else (350, 700, 1000, 1400)
-        print(process_table(process_rows(list(cfg.maps), sizes, cfg.timing_maps)))
+        print(process_table(process_rows(list(cfg.maps), sizes, cfg.timing_maps, pyc, breakdown)))
         return 0
     cfg = parse_config(argv)
     if not cfg.maps:

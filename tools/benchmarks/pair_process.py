@@ -10,6 +10,13 @@ remmerg.tools.benchmarks.pair_baseline A B`` (ORB + RANSAC
 CPU seconds per call (CPU from ``wait4``: robust on a shared machine, where wall
 times include waiting for a core), the ratio, and how many pairs each solved
 (within 2 cells and 3 degrees of the truth).
+
+Both run from compiled bytecode, as installed packages do (pip compiles them):
+the children get a ``PYTHONPYCACHEPREFIX`` in the run's temporary folder, and one
+unmeasured call of each writes it. Where ``PYTHONDONTWRITEBYTECODE`` is set and the
+source tree has no ``__pycache__`` (this project's machines), every process would
+otherwise compile the package's modules again (~0.02 s CPU for ``remmerg pair``,
+less for the baseline, which imports three of them); ``--no-pyc`` measures that.
 """
 
 from __future__ import annotations
@@ -29,11 +36,11 @@ import numpy as np
 __all__ = ["process_rows", "process_table"]
 
 
-def _call(argv: list[str], **env: str) -> tuple[str, float, float]:
+def _call(argv: list[str], base: dict[str, str], **env: str) -> tuple[str, float, float]:
     """(stdout, wall seconds, CPU seconds of the child) of one process."""
     t0 = time.perf_counter()
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                         env=dict(os.environ, OPENCV_LOG_LEVEL="SILENT", **env))
+                         env=dict(base, OPENCV_LOG_LEVEL="SILENT", **env))
     assert p.stdout is not None
     out = p.stdout.read().decode()
     _, status, ru = os.wait4(p.pid, 0)
@@ -41,8 +48,19 @@ def _call(argv: list[str], **env: str) -> tuple[str, float, float]:
     return out, time.perf_counter() - t0, ru.ru_utime + ru.ru_stime
 
 
-def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int) -> list[dict[str, Any]]:
-    """One row per pair: both methods' wall / CPU seconds and errors."""
+def _environment(tmp: str, pyc: bool) -> dict[str, str]:
+    """The children's environment: with ``pyc``, bytecode cached under ``tmp``."""
+    env = dict(os.environ)
+    if pyc:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = str(Path(tmp) / "pycache")
+    return env
+
+
+def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int,
+                 pyc: bool = True, breakdown: bool = False) -> list[dict[str, Any]]:
+    """One row per pair: both methods' wall / CPU seconds and errors; with
+    ``breakdown`` also the parts of :mod:`remmerg.tools.benchmarks.pair_parts`."""
     from remmerg.tools.benchmarks.pair import crop_moved, pair_error, scaled
 
     from remmerg.maps.mapio import read_map, write_map
@@ -52,6 +70,8 @@ def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int) -> lis
     worlds = [(p.stem, read_map(p, require_known=True)) for p in maps[:per_size]]
     rows = []
     with tempfile.TemporaryDirectory(prefix="remmerg-pair-proc-") as tmp:
+        base = _environment(tmp, pyc)
+        warm = True
         for cells in sizes:
             for name, world in worlds:
                 a = scaled(world, cells)
@@ -64,16 +84,26 @@ def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int) -> lis
                 runs = {"pair": (pair, {}), "serial": (pair, {"REMMERG_PAIR_AHEAD": "0"}),
                         "baseline": ([sys.executable, "-m", "remmerg.tools.benchmarks.pair_baseline",
                                       str(pa), str(pb)], {})}
+                if breakdown:
+                    parts = [sys.executable, "-m", "remmerg.tools.benchmarks.pair_parts"]
+                    runs |= {"interpreter": ([sys.executable, "-c", "pass"], {}),
+                             "startup": ([*parts, "startup", str(pa), str(pb)], {}),
+                             "no_second": ([*parts, "no-second-opinion", str(pa), str(pb)], {})}
+                if warm:  # writes the bytecode (with pyc), loads the files: not measured
+                    for argv, env in runs.values():
+                        _call(argv, base, **env)
+                    warm = False
                 for method, (argv, env) in runs.items():
-                    out, wall, cpu = _call(argv, **env)
+                    out, wall, cpu = _call(argv, base, **env)
                     obj = json.loads(out) if out.strip() else None
-                    est = obj.get("best") if method != "baseline" and obj else obj
+                    est = obj if method == "baseline" else obj.get("best") if obj else None
                     err = None if not est else pair_error(
                         a, b, Rigid2D(est["x"], est["y"], est["yaw"]), truth)
                     row[method] = {"wall": wall, "cpu": cpu, "err": err,
                                    "ok": err is not None and err[0] <= 2.0 and err[1] <= 3.0}
                 print(f"bench pair --process: {name} {cells}: pair {row['pair']['wall']:.2f} s, "
                       f"baseline {row['baseline']['wall']:.2f} s", file=sys.stderr, flush=True)
+                row["load"] = os.getloadavg()[0]
                 rows.append(row)
     return rows
 
@@ -95,4 +125,30 @@ def process_table(rows: list[dict[str, Any]]) -> str:
                      f"{med['pair']['wall'] / med['baseline']['wall']:.2f} / "
                      f"{med['pair']['cpu'] / med['baseline']['cpu']:.2f} | "
                      f"{ok['pair']}/{len(sel)} / {ok['baseline']}/{len(sel)} |")
+    if rows and "startup" in rows[0]:
+        lines += _breakdown(rows)
+    loads = [r["load"] for r in rows if "load" in r]
+    if loads:
+        lines.append(f"\nload average (1 min) during the run: {min(loads):.1f}-{max(loads):.1f}")
     return "\n".join(lines)
+
+
+def _breakdown(rows: list[dict[str, Any]]) -> list[str]:
+    """Medians over all pairs of each part (``--breakdown``)."""
+    def med(m: str, k: str) -> float:
+        return statistics.median(r[m][k] for r in rows)
+
+    parts = [("interpreter alone (`python -c pass`)", "interpreter"),
+             ("start-up + both maps read (imports, command line, every merger registered)",
+              "startup"),
+             ("`remmerg pair`, the rule without its second opinion (not the project's rule)",
+              "no_second"),
+             ("`remmerg pair`", "pair"), ("baseline (start-up, reading, ORB + RANSAC)", "baseline")]
+    out = ["", "| part (median of all pairs) | wall (s) | CPU (s) |", "|---|---|---|"]
+    out += [f"| {label} | {med(m, 'wall'):.3f} | {med(m, 'cpu'):.3f} |" for label, m in parts]
+    search = med("pair", "cpu") - med("startup", "cpu")
+    second = med("pair", "cpu") - med("no_second", "cpu")
+    out.append(f"\nCPU of `remmerg pair` after its start-up (search + rule): {search:.3f} s, of "
+               f"which the second opinion ~{second:.3f} s; the baseline's whole process: "
+               f"{med('baseline', 'cpu'):.3f} s.")
+    return out
