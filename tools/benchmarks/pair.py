@@ -354,6 +354,9 @@ def parse_config(argv: list[str] | None) -> BenchConfig:
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write all rows as JSON")
     p.add_argument("--process", action="store_true",
                    help="only time `remmerg pair` and the baseline as processes, side by side")
+    p.add_argument("--other-tree", type=Path, default=None, metavar="DIR",
+                   help="with --process: also time the remmerg pair of the remmerg package "
+                        "in DIR (another version), in the same run")
     p.add_argument("--breakdown", action="store_true",
                    help="with --process: also time the parts of a remmerg pair process "
                         "(interpreter, start-up and reading, the rule without its second opinion)")
@@ -397,11 +400,20 @@ def main(argv: list[str] | None = None) -> int:
         args.remove("--process")
         pyc, breakdown = "--no-pyc" not in args, "--breakdown" in args
         args = [a for a in args if a not in ("--no-pyc", "--breakdown")]
+        other = None
+        if "--other-tree" in args:
+            i = args.index("--other-tree")
+            other = Path(args[i + 1]).resolve()
+            del args[i:i + 2]
+            if not (other / "remmerg" / "__init__.py").is_file():
+                print(f"tools/bench pair: no remmerg package in {other}", file=sys.stderr)
+                return 2
         cfg = parse_config(args)
         from remmerg.tools.benchmarks.pair_process import process_rows, process_table
 
         sizes = cfg.sizes if "--sizes" in args else (350, 700, 1000, 1400)
-        print(process_table(process_rows(list(cfg.maps), sizes, cfg.timing_maps, pyc, breakdown)))
+        print(process_table(process_rows(list(cfg.maps), sizes, cfg.timing_maps, pyc, breakdown,
+                                         other)))
         return 0
     cfg = parse_config(argv)
     if not cfg.maps:

@@ -17,6 +17,11 @@ unmeasured call of each writes it. Where ``PYTHONDONTWRITEBYTECODE`` is set and 
 source tree has no ``__pycache__`` (this project's machines), every process would
 otherwise compile the package's modules again (~0.02 s CPU for ``remmerg pair``,
 less for the baseline, which imports three of them); ``--no-pyc`` measures that.
+
+``--other-tree DIR`` adds the ``remmerg pair`` of another version (DIR holds its
+``remmerg`` package, put first on ``PYTHONPATH``) to the same run, with whether its
+JSON output equals this version's; ``--breakdown`` adds the parts of a ``remmerg
+pair`` process (:mod:`remmerg.tools.benchmarks.pair_parts`).
 """
 
 from __future__ import annotations
@@ -58,9 +63,12 @@ def _environment(tmp: str, pyc: bool) -> dict[str, str]:
 
 
 def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int,
-                 pyc: bool = True, breakdown: bool = False) -> list[dict[str, Any]]:
+                 pyc: bool = True, breakdown: bool = False,
+                 other: Path | None = None) -> list[dict[str, Any]]:
     """One row per pair: both methods' wall / CPU seconds and errors; with
-    ``breakdown`` also the parts of :mod:`remmerg.tools.benchmarks.pair_parts`."""
+    ``breakdown`` also the parts of :mod:`remmerg.tools.benchmarks.pair_parts`; with
+    ``other`` (a folder holding another version's ``remmerg`` package) also that
+    version's ``remmerg pair``, and whether its JSON equals this one's."""
     from remmerg.tools.benchmarks.pair import crop_moved, pair_error, scaled
 
     from remmerg.maps.mapio import read_map, write_map
@@ -84,6 +92,8 @@ def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int,
                 runs = {"pair": (pair, {}), "serial": (pair, {"REMMERG_PAIR_AHEAD": "0"}),
                         "baseline": ([sys.executable, "-m", "remmerg.tools.benchmarks.pair_baseline",
                                       str(pa), str(pb)], {})}
+                if other is not None:
+                    runs["other"] = (pair, {"PYTHONPATH": str(other)})
                 if breakdown:
                     parts = [sys.executable, "-m", "remmerg.tools.benchmarks.pair_parts"]
                     runs |= {"interpreter": ([sys.executable, "-c", "pass"], {}),
@@ -93,8 +103,10 @@ def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int,
                     for argv, env in runs.values():
                         _call(argv, base, **env)
                     warm = False
+                outs: dict[str, str] = {}
                 for method, (argv, env) in runs.items():
                     out, wall, cpu = _call(argv, base, **env)
+                    outs[method] = out
                     obj = json.loads(out) if out.strip() else None
                     est = obj if method == "baseline" else obj.get("best") if obj else None
                     err = None if not est else pair_error(
@@ -104,6 +116,8 @@ def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int,
                 print(f"bench pair --process: {name} {cells}: pair {row['pair']['wall']:.2f} s, "
                       f"baseline {row['baseline']['wall']:.2f} s", file=sys.stderr, flush=True)
                 row["load"] = os.getloadavg()[0]
+                if other is not None:
+                    row["other"]["same"] = outs["other"] == outs["pair"]
                 rows.append(row)
     return rows
 
@@ -125,6 +139,8 @@ def process_table(rows: list[dict[str, Any]]) -> str:
                      f"{med['pair']['wall'] / med['baseline']['wall']:.2f} / "
                      f"{med['pair']['cpu'] / med['baseline']['cpu']:.2f} | "
                      f"{ok['pair']}/{len(sel)} / {ok['baseline']}/{len(sel)} |")
+    if rows and "other" in rows[0]:
+        lines += _other(rows)
     if rows and "startup" in rows[0]:
         lines += _breakdown(rows)
     loads = [r["load"] for r in rows if "load" in r]
@@ -151,4 +167,21 @@ def _breakdown(rows: list[dict[str, Any]]) -> list[str]:
     out.append(f"\nCPU of `remmerg pair` after its start-up (search + rule): {search:.3f} s, of "
                f"which the second opinion ~{second:.3f} s; the baseline's whole process: "
                f"{med('baseline', 'cpu'):.3f} s.")
+    return out
+
+
+def _other(rows: list[dict[str, Any]]) -> list[str]:
+    """This version's ``remmerg pair`` beside the other tree's (``--other-tree``)."""
+    def med(m: str, k: str, sel: list[dict[str, Any]]) -> float:
+        return statistics.median(r[m][k] for r in sel)
+
+    out = ["", "| cells | other tree's remmerg pair wall / CPU (s) | this tree's (s) | "
+               "CPU this / other | same JSON |", "|---|---|---|---|---|"]
+    groups = sorted({r["cells"] for r in rows})
+    for label, sel in [*((str(c), [r for r in rows if r["cells"] == c]) for c in groups),
+                       ("all", rows)]:
+        out.append(f"| {label} | {med('other', 'wall', sel):.2f} / {med('other', 'cpu', sel):.2f} "
+                   f"| {med('pair', 'wall', sel):.2f} / {med('pair', 'cpu', sel):.2f} | "
+                   f"{med('pair', 'cpu', sel) / med('other', 'cpu', sel):.2f} | "
+                   f"{sum(r['other']['same'] for r in sel)}/{len(sel)} |")
     return out
