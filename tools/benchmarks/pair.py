@@ -354,6 +354,8 @@ def parse_config(argv: list[str] | None) -> BenchConfig:
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write all rows as JSON")
     p.add_argument("--process", action="store_true",
                    help="only time `remmerg pair` and the baseline as processes, side by side")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="with --process: run every command N times per pair (medians)")
     p.add_argument("--other-tree", type=Path, default=None, metavar="DIR",
                    help="with --process: also time the remmerg pair of the remmerg package "
                         "in DIR (another version), in the same run")
@@ -400,7 +402,11 @@ def main(argv: list[str] | None = None) -> int:
         args.remove("--process")
         pyc, breakdown = "--no-pyc" not in args, "--breakdown" in args
         args = [a for a in args if a not in ("--no-pyc", "--breakdown")]
-        other = None
+        other, repeat = None, 1
+        if "--repeat" in args:
+            i = args.index("--repeat")
+            repeat = int(args[i + 1])
+            del args[i:i + 2]
         if "--other-tree" in args:
             i = args.index("--other-tree")
             other = Path(args[i + 1]).resolve()
@@ -413,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
 
         sizes = cfg.sizes if "--sizes" in args else (350, 700, 1000, 1400)
         print(process_table(process_rows(list(cfg.maps), sizes, cfg.timing_maps, pyc, breakdown,
-                                         other)))
+                                         other, repeat)))
         return 0
     cfg = parse_config(argv)
     if not cfg.maps:

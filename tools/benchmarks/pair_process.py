@@ -21,7 +21,8 @@ less for the baseline, which imports three of them); ``--no-pyc`` measures that.
 ``--other-tree DIR`` adds the ``remmerg pair`` of another version (DIR holds its
 ``remmerg`` package, put first on ``PYTHONPATH``) to the same run, with whether its
 JSON output equals this version's; ``--breakdown`` adds the parts of a ``remmerg
-pair`` process (:mod:`remmerg.tools.benchmarks.pair_parts`).
+pair`` process (:mod:`remmerg.tools.benchmarks.pair_parts`); ``--repeat N`` runs
+every command N times per pair, in turn, and keeps each one's median.
 """
 
 from __future__ import annotations
@@ -64,11 +65,12 @@ def _environment(tmp: str, pyc: bool) -> dict[str, str]:
 
 def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int,
                  pyc: bool = True, breakdown: bool = False,
-                 other: Path | None = None) -> list[dict[str, Any]]:
+                 other: Path | None = None, repeat: int = 1) -> list[dict[str, Any]]:
     """One row per pair: both methods' wall / CPU seconds and errors; with
     ``breakdown`` also the parts of :mod:`remmerg.tools.benchmarks.pair_parts`; with
     ``other`` (a folder holding another version's ``remmerg`` package) also that
-    version's ``remmerg pair``, and whether its JSON equals this one's."""
+    version's ``remmerg pair``, and whether its JSON equals this one's. Each command
+    runs ``repeat`` times per pair (all of them in turn), the medians kept."""
     from remmerg.tools.benchmarks.pair import crop_moved, pair_error, scaled
 
     from remmerg.maps.mapio import read_map, write_map
@@ -104,9 +106,15 @@ def process_rows(maps: list[Path], sizes: tuple[int, ...], per_size: int,
                         _call(argv, base, **env)
                     warm = False
                 outs: dict[str, str] = {}
-                for method, (argv, env) in runs.items():
-                    out, wall, cpu = _call(argv, base, **env)
-                    outs[method] = out
+                times: dict[str, list[tuple[float, float]]] = {m: [] for m in runs}
+                for _ in range(max(1, repeat)):  # in alternation, the medians kept
+                    for method, (argv, env) in runs.items():
+                        out, wall, cpu = _call(argv, base, **env)
+                        times[method].append((wall, cpu))
+                        outs.setdefault(method, out)  # the first call's answer is scored
+                for method, out in outs.items():
+                    wall = statistics.median(t[0] for t in times[method])
+                    cpu = statistics.median(t[1] for t in times[method])
                     obj = json.loads(out) if out.strip() else None
                     est = obj if method == "baseline" else obj.get("best") if obj else None
                     err = None if not est else pair_error(
