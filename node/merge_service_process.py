@@ -49,6 +49,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from remmerg.tools.common import D_MAX_HELP
+
 from remmerg.codec.keys import alive_key, map_key, state_key, tree_key
 
 from .common import NodeUsageError, chunk_arg, run_cli, setup_logging, stop_on_signals
@@ -114,16 +116,19 @@ def _declare(session: Any, node: MergeService, box: Mailbox, cfg: MergeServiceCo
         if snap is not None:
             query.reply(state_key(fleet, node.merger_id), snap)
 
-    keep: list[Any] = [session.liveliness().declare_token(alive_key(fleet, "merger",
-                                                                     node.merger_id))]
+    # Subscribers and queryables first, the token last: another merger that sees the
+    # token asks for our state at once, so the state queryable is declared before
+    # (one that finds none asks again: MergeService.state_requests).
+    keep: list[Any] = [
+        session.declare_subscriber(map_key(fleet), box.on_sample),
+        session.declare_subscriber(tkey, box.on_sample),
+        session.liveliness().declare_subscriber(alive_key(fleet), box.on_liveliness, history=True),
+        session.declare_queryable(tkey, on_query),
+        session.declare_queryable(map_key(fleet), on_map_query),
+        session.declare_queryable(state_key(fleet, node.merger_id), on_state_query),
+        session.liveliness().declare_token(alive_key(fleet, "merger", node.merger_id))]
     discover(session, fleet, cfg.discover, on_token=node.on_liveliness, on_tree=node.on_tree)
-    return keep + [session.declare_subscriber(map_key(fleet), box.on_sample),
-                   session.declare_subscriber(tkey, box.on_sample),
-                   session.liveliness().declare_subscriber(alive_key(fleet), box.on_liveliness,
-                                                           history=True),
-                   session.declare_queryable(tkey, on_query),
-                   session.declare_queryable(map_key(fleet), on_map_query),
-                   session.declare_queryable(state_key(fleet, node.merger_id), on_state_query)]
+    return keep
 
 
 def run(cfg: MergeServiceConfig, *, stop: threading.Event | None = None) -> int:
@@ -225,7 +230,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="state file, written atomically after every iteration and resumed from")
     p.add_argument("--t-max", type=float, default=1.0, help="time budget of one iteration (s)")
     p.add_argument("--hset", type=int, default=16)
-    p.add_argument("--dmax", type=int, default=2)
+    p.add_argument("--dmax", type=int, default=2, help=D_MAX_HELP + " (default 2)")
     p.add_argument("--threshold", type=float, default=0.95)
     p.add_argument("--adaptive", action="store_true", help="adaptive threshold (thesis table 5.6)")
     p.add_argument("--merger", default="hough", help="local merger: hough, features, correlation, auto")
