@@ -147,8 +147,9 @@ def run(config: PairConfig) -> tuple[MergeResult, Verdict]:
         if not config.quiet:
             print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
 
-    a = read_map(check_map_file(config.map_a), require_known=True)
-    b = read_map(check_map_file(config.map_b), require_known=True)
+    # Frozen: the mergers and the rule then share each map's tri-state view.
+    a = read_map(check_map_file(config.map_a), require_known=True).freeze()
+    b = read_map(check_map_file(config.map_b), require_known=True).freeze()
     say(f"A {config.map_a.name} {a.shape[1]}x{a.shape[0]} cells @ {a.resolution} m; "
         f"B {config.map_b.name} {b.shape[1]}x{b.shape[0]} cells @ {b.resolution} m; "
         f"merger {config.merger}")
@@ -197,7 +198,17 @@ def format_result(result: MergeResult, verdict: Verdict) -> str:
 @cli_entry(PROG)
 def main(argv: list[str] | None = None) -> int:
     config = parse_config(argv)
-    result, verdict = run(config)
+    import cv2
+
+    # OpenCV on the calling thread: the second opinion's thread is the parallel
+    # part, and OpenCV's own pool only adds CPU time on a busy machine (the
+    # results do not depend on it). Restored for in-process callers.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        result, verdict = run(config)
+    finally:
+        cv2.setNumThreads(threads)
     if config.json:
         print_json(to_json(result, verdict))
     else:
