@@ -167,7 +167,9 @@ def test_garbage_and_foreign_replies_are_dropped_and_counted(staged, hub):
         for now, counter in (("garbage", "malformed"), ("empty", "malformed"),
                              ("foreign", "foreign"), ("lie", "wrong")):
             mode["now"] = now
-            prop = RemoteProposer(session, FLEET, timeout=5.0)
+            # The merger waits for every reply (no overtaking by a local merge, a
+            # generous deadline): under load a reply must still arrive, to be counted.
+            prop = RemoteProposer(session, FLEET, timeout=20.0, overtake=False)
             try:
                 wait_for(lambda p=prop: p.capacity() == 1, 30, "the hostile worker's token")
                 assert _run(stages, prop) == reference, now
