@@ -21,9 +21,8 @@ __all__ = ["GROSS", "Judge", "centroid", "error", "largest_connected"]
 #: few cells of the robots' own odometry drift.
 GROSS = (20.0, 10.0)
 #: Errors count cells of the right map, but never cells finer than this (metres):
-#: the unit of the acceptance rule's own distances (``remmerg.local_merging.evalim.
-#: MIN_RULE_CELL``), so that "3 cells" means the same on a 0.03 m map as on a
-#: 0.05 m one.
+#: the unit of EvaLIM's tolerance (``remmerg.local_merging.evalim.MIN_RULE_CELL``),
+#: so that "3 cells" means the same on a 0.03 m map as on a 0.05 m one.
 MIN_CELL = 0.05
 
 

@@ -51,7 +51,7 @@ from ..local_merging.acceptance import (
     judge,
     known_area,
 )
-from ..local_merging.evalim import EvalResult, PairEvaluator, rule_cell
+from ..local_merging.evalim import EvalResult, PairEvaluator
 from ..local_merging.local_merger import Candidate, LocalMerger, MergeResult, get_merger
 from ..local_merging.refinement import refine
 from ..maps.grid import OccupancyGrid
@@ -224,9 +224,7 @@ class Engine:
         return hashlib.sha1(body.encode()).hexdigest()[:16]
 
     def _cell(self, item: str) -> float:
-        """Metres per cell of the rule's distances for ``item`` (its leftmost map's
-        resolution, at least MIN_RULE_CELL: :func:`~remmerg.local_merging.evalim.rule_cell`)."""
-        return rule_cell(self._grids[self.tree.leftmost(item)].resolution)
+        return self._grids[self.tree.leftmost(item)].resolution
 
     def render(self, item: str) -> OccupancyGrid:
         """The map of ``item`` (a local map, or a hypothesis rendered from its

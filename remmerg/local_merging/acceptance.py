@@ -38,7 +38,7 @@ import numpy as np
 from ..maps.grid import OccupancyGrid
 from ..maps.transform import Rigid2D
 from .constraint import DEFAULT_MIN_CONSTRAINT, constraint_axes
-from .evalim import EvalResult, rule_cell
+from .evalim import EvalResult
 from .local_merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merger
 from .refinement import refine
 from .rivals import probe_rival
@@ -190,7 +190,7 @@ def probe_rival_placement(evaluate: Callable[[Rigid2D], EvalResult], a: Occupanc
     """(score, transform) of the best probed rival of ``t``
     (:func:`remmerg.rivals.probe_rival`) that is distinct from ``t`` and ``counts``
     (overlaps enough); None if none."""
-    cell = cell or rule_cell(a.resolution, b.resolution)
+    cell = cell or max(a.resolution, b.resolution)
     dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
     return probe_rival(
         evaluate, a, b, t, periods=rule.probe_periods, fits=rule.probe_fits, min_dist=dist,
@@ -283,7 +283,7 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
         # part of a large component is less evidence than the best fitting much of it.
         return rule.rival_overlap <= 0 or overlap * cell_area >= rule.rival_overlap * items
 
-    cell = cell or rule_cell(a.resolution, b.resolution)
+    cell = cell or max(a.resolution, b.resolution)
     dist, angle = rule.rival_cells * cell, math.radians(rule.rival_degrees)
     made: list[Callable[[Rigid2D], EvalResult]] = []
 
@@ -346,7 +346,7 @@ def pinned(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, rule: AcceptRule,
                f"direction only (constraint {ratio:.2f} < {rule.min_constraint:.2f})")
     if evaluate is None or score is None or not rule.slide_search:
         return note, refusal
-    cell = cell or rule_cell(a.resolution, b.resolution)
+    cell = cell or max(a.resolution, b.resolution)
     slid = slide_rival(evaluate, t, weak, cell, rule)
     if slid is None:
         return note + "; no slide along the walls scores", ""

@@ -173,18 +173,22 @@ def _ratio(sim: int, total: int) -> float:
     return sim / total if total > 0 else 0.0
 
 
-#: The rule's distances -- EvaLIM's ``d_max``, a rival's distance, the steps of a
-#: refinement -- count cells of the coarser map, but never cells finer than this
-#: (metres). How far two maps of one place disagree is set by the robots' sensors
-#: and odometry, not by the grid a user chose: at the thesis's d_max 2, a 0.03 m
-#: map would otherwise be allowed 6 cm where a 0.05 m one is allowed 10 cm, and
-#: its merges refused for the drift a 0.05 m map of the same run is forgiven.
+#: EvaLIM's ``d_max`` counts cells of the coarser map, but never cells finer than
+#: this (metres). How far two maps of one place disagree is set by the robots'
+#: sensors and odometry, not by the grid a user chose: at the thesis's d_max 2, a
+#: 0.03 m map would otherwise be allowed 6 cm where a 0.05 m one is allowed 10 cm,
+#: and its merges refused for the drift a 0.05 m map of the same run is forgiven.
+#: (The acceptance rule's other distances -- how far a rival must lie to be
+#: distinct, the slide search's steps -- still count the maps' own cells: counted
+#: in 5 cm cells too, a rival slide 0.3-0.5 m along a warehouse's shelf rows no
+#: longer counted, and a placement 7.5 m off was accepted; docs/bench/merge.md,
+#: round 6.)
 MIN_RULE_CELL = 0.05
 
 
 def rule_cell(*resolutions: float) -> float:
-    """Metres per cell of the rule's distances for maps of these resolutions:
-    the coarsest, or :data:`MIN_RULE_CELL` if that is finer."""
+    """Metres per cell of EvaLIM's ``d_max`` for maps of these resolutions: the
+    coarsest, or :data:`MIN_RULE_CELL` if that is finer."""
     return max(max(resolutions), MIN_RULE_CELL)
 
 
