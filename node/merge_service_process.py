@@ -232,7 +232,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--hset", type=int, default=16)
     p.add_argument("--dmax", type=int, default=2, help=D_MAX_HELP + " (default 2)")
     p.add_argument("--threshold", type=float, default=0.95)
-    p.add_argument("--adaptive", action="store_true", help="adaptive threshold (thesis table 5.6)")
+    p.add_argument("--adaptive", action=argparse.BooleanOptionalAction, default=True,
+                   help="adaptive threshold, thesis table 5.6 (default: on; --no-adaptive: fixed)")
     p.add_argument("--merger", default="hough", help="local merger: hough, features, correlation, auto")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="any other engine parameter (EngineParams field), e.g. ambiguity=0.02")

@@ -325,7 +325,8 @@ def test_adaptive_threshold_follows_table_5_6():
     expected = {2: 0.95, 3: 0.948, 4: 0.946, 5: 0.944, 6: 0.942, 7: 0.940, 8: 0.938, 9: 0.936}
     for k, v in expected.items():
         assert p.threshold_for(k) == pytest.approx(v)
-    assert EngineParams().threshold_for(9) == 0.95
+    assert EngineParams(adaptive=False).threshold_for(9) == 0.95
+    assert EngineParams().adaptive  # on by default (thesis 5.3.3, docs/EXPERIMENTS.md)
 
 
 def corrupted_world() -> np.ndarray:

@@ -154,7 +154,7 @@ def test_a_path_and_an_isolated_map_deadlock_everything():
 
 def test_the_adaptive_threshold_admits_a_join_just_under_the_fixed_one():
     edges = {frozenset((0, 1)), frozenset((1, 2))}
-    fixed = EngineParams(threshold=0.95)
+    fixed = EngineParams(threshold=0.95, adaptive=False)
     adaptive = EngineParams(threshold=0.95, adaptive=True)
     join = scorer(edges, three=0.949)
     assert enumerate_hypotheses("ABC", join, fixed.threshold_for).largest() == 2

@@ -110,8 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"{D_MAX_HELP} (default {DEFAULT_D_MAX})")
     p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, metavar="H",
                    help=f"confirmation threshold hval_min in [0, 1] (default {DEFAULT_THRESHOLD})")
-    p.add_argument("--adaptive", action="store_true",
-                   help="adaptive threshold: H - 0.002 (k - 2) for a merge of k maps")
+    p.add_argument("--adaptive", action=argparse.BooleanOptionalAction, default=True,
+                   help="adaptive threshold: H - 0.002 (k - 2) for a merge of k maps, thesis "
+                        "table 5.6 (default: on; --no-adaptive: the fixed H)")
     p.add_argument("--component-merging", action="store_true",
                    help="in a deadlock, try an item against the parts of another")
     add_guard_options(p)

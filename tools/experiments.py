@@ -96,8 +96,9 @@ class Config:
 
     def params(self) -> EngineParams:
         over = known_overrides(VARIANTS.get(self.variant, {}))
+        # The thesis's sweep (5.2) is with the fixed threshold; "adaptive" is a variant.
         base = EngineParams(d_max=self.d_max, threshold=self.threshold, hset=self.hset,
-                            merger=self.merger)
+                            merger=self.merger, adaptive=False)
         return replace(base, **over)
 
 

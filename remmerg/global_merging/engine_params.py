@@ -41,8 +41,11 @@ class EngineParams:
     """Parameters of the engine.
 
     ``hset``, ``d_max``, ``threshold`` (hval_min) and ``w_occ`` default to the
-    thesis's chosen values. With ``adaptive`` a merge of k local maps needs
-    ``threshold - adaptive_step * (k - 2)`` (thesis table 5.6). ``keep_margin`` lets
+    thesis's chosen values. With ``adaptive`` (on: the thesis's own remedy, 5.3.3,
+    recommended by docs/EXPERIMENTS.md; session 5) a merge of k local maps needs
+    ``threshold - adaptive_step * (k - 2)`` (thesis table 5.6): a merge of
+    components compares rendered composites whose parts each carry a little
+    residual drift, so a right one scores a little lower than a merge of two maps. ``keep_margin`` lets
     an accepted hypothesis stay while its re-evaluation is within the margin below
     its threshold (0: the thesis's rule). ``component_merging`` tries, once every
     pair of top-level items has been attempted on its current data, a top-level item
@@ -80,7 +83,7 @@ class EngineParams:
     hset: int = DEFAULT_HSET
     d_max: int = DEFAULT_D_MAX
     threshold: float = DEFAULT_THRESHOLD
-    adaptive: bool = False
+    adaptive: bool = True
     component_merging: bool = False
     t_max: float | None = None
     merger: str = "hough"

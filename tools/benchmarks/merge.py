@@ -483,7 +483,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stages", type=int, default=5)
     p.add_argument("--steps", type=int, default=10, help="iterations per stage (default 10)")
     p.add_argument("--merger", default="auto" if "auto" in available_mergers() else "hough")
-    p.add_argument("--adaptive", action="store_true")
+    p.add_argument("--adaptive", action=argparse.BooleanOptionalAction,
+                   default=EngineParams().adaptive,
+                   help="adaptive threshold, thesis table 5.6 (default: on, as the engine)")
     p.add_argument("--component-merging", action="store_true")
     p.add_argument("--keep-margin", type=float, default=0.0)
     p.add_argument("--ambiguity", type=float, default=EngineParams().ambiguity,
