@@ -13,6 +13,16 @@ on a serial port), and
   a valid map from another process with the same id is reported (two robots
   configured with one id would corrupt each other's map).
 
+``--replay-fleet DIR`` replays every robot of a ``remmerg dataset`` / ``remmerg sim``
+directory (``DIR/ROBOT/stage_KK.yaml``; ``--robots N``: the first N) in this one
+process: one Zenoh session, and for each robot what a node of its own does - its
+key, version, publications, queryable, liveliness token and own-key check - so a
+merger cannot tell it from N processes. Stages are read when due (one map per
+robot held) and each robot's are shifted by a fraction of ``--interval``, so the
+fleet's publications spread over the interval. It costs a machine far less than
+N processes (the fleet benchmark's many robots: ``tools/bench service
+--robots-from replay``).
+
 SIGINT / SIGTERM stop it cleanly (the session is closed, the token withdrawn).
 """
 
@@ -81,6 +91,9 @@ class RobotNodeConfig:
     status: Path | None = None
     duration: float | None = None
     lossless: bool = False
+    replay_fleet: Path | None = None
+    #: with ``replay_fleet``: how many of its robots (None: all)
+    replay_count: int | None = None
 
 
 def make_source(cfg: RobotNodeConfig) -> MapSource:
@@ -198,8 +211,32 @@ def _digest(grid: Any, pose: Any) -> bytes:
     return h.digest()
 
 
+def fleet_sources(directory: Path, count: int | None, interval: float) -> list[tuple[str, MapSource]]:
+    """The robots of a fleet directory (``DIR/ROBOT/stage_*.yaml``, robot ids in name
+    order; the first ``count`` of them), each a lazily read replay whose stages are
+    shifted by ``i / n`` of the interval."""
+    if not directory.is_dir():
+        raise NodeUsageError(f"--replay-fleet {directory}: not a directory")
+    robots = sorted(d for d in directory.iterdir()
+                    if d.is_dir() and d.name != "final" and any(d.glob("stage_*.yaml")))
+    if not robots:
+        raise NodeUsageError(f"--replay-fleet {directory}: no ROBOT/stage_*.yaml inside "
+                             "(the layout of remmerg dataset / remmerg sim)")
+    if count is not None:
+        if count > len(robots):
+            raise NodeUsageError(f"--robots {count}: {directory} holds {len(robots)} robots")
+        robots = robots[:count]
+    n = len(robots)
+    return [(chunk_arg(d.name, "robot id"),
+             ReplaySource(sorted(d.glob("stage_*.yaml")), interval=interval, lazy=True,
+                          phase=interval * i / n))
+            for i, d in enumerate(robots)]
+
+
 def run(cfg: RobotNodeConfig, *, stop: threading.Event | None = None) -> int:
     """Run a robot node until SIGINT/SIGTERM, ``stop`` or ``cfg.duration``."""
+    if cfg.replay_fleet is not None:
+        return run_many(cfg, stop=stop)
     source = make_source(cfg)  # bad inputs fail here, before any signal handler or session
     stop = stop or stop_on_signals()
     robot = chunk_arg(cfg.robot or source.name_hint or "robot", "robot id")
@@ -223,7 +260,7 @@ def run(cfg: RobotNodeConfig, *, stop: threading.Event | None = None) -> int:
                     session.declare_subscriber(key, box.on_sample),
                     session.liveliness().declare_token(alive_key(fleet, "robot", robot))]
             log.info("robot %s up on %s (source %s)", robot, key, cfg.source)
-            _loop(node, pub, box, cfg, stop)
+            _loop([(node, pub)], box, cfg, stop, lambda: _write_status(cfg.status, node))
             del keep
     finally:
         source.close()
@@ -232,25 +269,67 @@ def run(cfg: RobotNodeConfig, *, stop: threading.Event | None = None) -> int:
     return 0
 
 
-def _loop(node: RobotNode, pub: Any, box: Mailbox, cfg: RobotNodeConfig,
-          stop: threading.Event) -> None:
-    tick = min(0.05, node.min_period or 0.05)
+def run_many(cfg: RobotNodeConfig, *, stop: threading.Event | None = None) -> int:
+    """Replay every robot of ``cfg.replay_fleet`` in this process, on one session."""
+    assert cfg.replay_fleet is not None
+    sources = fleet_sources(cfg.replay_fleet, cfg.replay_count, cfg.interval)
+    stop = stop or stop_on_signals()
+    fleet = cfg.zenoh.fleet
+    nodes = [RobotNode(robot, fleet, src, VersionCounter(
+                 None if cfg.state_dir is None else cfg.state_dir / f"{fleet}.{robot}.version"),
+                 rate=cfg.rate, lossless=cfg.lossless) for robot, src in sources]
+    box = Mailbox(limit=max(1000, 20 * len(nodes)))
+    try:
+        with open_session(zenoh_config(cfg.zenoh)) as session:
+            pubs, keep = [], []
+            for node in nodes:
+                key = map_key(fleet, node.robot)
+                pubs.append(publisher(session, key))
+                # Keep every declared entity referenced: a dropped token is withdrawn at once.
+                keep += [session.declare_queryable(key, _answer(node, key)),
+                         session.declare_subscriber(key, box.on_sample),
+                         session.liveliness().declare_token(alive_key(fleet, "robot", node.robot))]
+            log.info("%d replayed robots up on %s (%s)", len(nodes), map_key(fleet), cfg.replay_fleet)
+            _loop(list(zip(nodes, pubs, strict=True)), box, cfg, stop,
+                  lambda: _write_many_status(cfg.status, nodes))
+            del keep
+    finally:
+        _write_many_status(cfg.status, nodes)
+    log.info("%d replayed robots stopped after %d maps", len(nodes), sum(n.published for n in nodes))
+    return 0
+
+
+def _answer(node: RobotNode, key: str) -> Any:
+    def on_query(query: Any) -> None:
+        node.queries += 1
+        if node.latest is not None:
+            query.reply(key, node.latest)
+    return on_query
+
+
+def _loop(nodes: list[tuple[RobotNode, Any]], box: Mailbox, cfg: RobotNodeConfig,
+          stop: threading.Event, write_status: Any) -> None:
+    tick = min(0.05, min(n.min_period for n, _ in nodes) or 0.05)
+    by_key = {map_key(n.fleet, n.robot): n for n, _ in nodes}
     start = last = time.monotonic()
     last_status = -1.0
     while not stop.is_set():
         now = time.monotonic()
         if cfg.duration is not None and now - start >= cfg.duration:
             break
-        payload = node.tick(now - last, now)
+        sent = False
+        for node, pub in nodes:
+            payload = node.tick(now - last, now)
+            if payload is not None:
+                pub.put(payload)
+                sent = True
+                log.debug("published %s version %d (%d bytes)", node.robot, node.version, len(payload))
         last = now
-        if payload is not None:
-            pub.put(payload)
         for k, p in box.take()[0]:
-            node.on_own_key(k, p)
-        if payload is not None:
-            log.debug("published %s version %d (%d bytes)", node.robot, node.version, len(payload))
-        if cfg.status is not None and (payload is not None or now - last_status > 1.0):
-            _write_status(cfg.status, node)
+            if (own := by_key.get(k)) is not None:
+                own.on_own_key(k, p)
+        if cfg.status is not None and ((sent and len(nodes) == 1) or now - last_status > 1.0):
+            write_status()
             last_status = now
         stop.wait(max(0.0, tick - (time.monotonic() - now)))
 
@@ -258,6 +337,16 @@ def _loop(node: RobotNode, pub: Any, box: Mailbox, cfg: RobotNodeConfig,
 def _write_status(path: Path | None, node: RobotNode) -> None:
     if path is not None:
         atomic_write(path, json.dumps(node.status()).encode())
+
+
+def _write_many_status(path: Path | None, nodes: list[RobotNode]) -> None:
+    """The replayed fleet's status: totals, and each robot's own status."""
+    if path is not None:
+        doc = {"robots": [n.status() for n in nodes],
+               **{k: sum(int(n.status()[k]) for n in nodes)
+                  for k in ("published", "bytes_sent", "malformed", "duplicates", "queries")},
+               "finished": all(n.source.finished for n in nodes)}
+        atomic_write(path, json.dumps(doc).encode())
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -271,11 +360,17 @@ def _parser() -> argparse.ArgumentParser:
                         "or a ROS bag (one robot's OccupancyGrid topic, see --topic)")
     p.add_argument("--topic", default=None, metavar="REGEX",
                    help="replaying a ROS bag: its OccupancyGrid topic to replay (default: the only one)")
+    p.add_argument("--replay-fleet", type=Path, default=None, metavar="DIR",
+                   help="replay every robot of a remmerg dataset / sim directory "
+                        "(DIR/ROBOT/stage_KK.yaml) in this one process, each on its own key "
+                        "(--robots N: the first N)")
     p.add_argument("--interval", type=float, default=2.0, help="seconds between replayed stages")
     p.add_argument("--world", default="generated",
                    help="simulated world: map YAML or generated[:SEED] (default: generated)")
     p.add_argument("--index", type=int, default=0, help="this robot's index in the simulated fleet")
-    p.add_argument("--robots", dest="count", type=int, default=1, help="simulated fleet size")
+    p.add_argument("--robots", dest="count", type=int, default=None,
+                   help="simulated fleet size (default 1); with --replay-fleet, how many of its "
+                        "robots (default all)")
     p.add_argument("--seed", dest="fleet_seed", type=int, default=0, help="simulated fleet seed")
     p.add_argument("--speed", type=float, default=4.0, help="simulated seconds per wall second")
     p.add_argument("--sensor", choices=("range", "bump"), default="range")
@@ -322,12 +417,24 @@ def _check_numbers(a: argparse.Namespace) -> None:
             raise NodeUsageError(f"--world {a.world!r}: expected generated or generated:SEED (an integer)")
 
 
+def _check_replay_fleet(a: argparse.Namespace) -> None:
+    if a.replay_fleet is None:
+        return
+    if a.replay or a.robot or a.source not in (None, "replay"):
+        raise NodeUsageError("--replay-fleet replays a whole fleet: no --replay, --robot or "
+                             "--source sim/roomba with it")
+    if a.count is not None and a.count < 1:
+        raise NodeUsageError(f"--robots must be at least 1, got {a.count}")
+
+
 def config_from_args(a: argparse.Namespace) -> RobotNodeConfig:
     """The node config of parsed flags."""
     _check_numbers(a)
+    _check_replay_fleet(a)
     return RobotNodeConfig(
-        zenoh=zenoh_options(a), robot=a.robot, source=a.source or ("replay" if a.replay else "sim"),
-        replay=a.replay, topic=a.topic, interval=a.interval, world=a.world, index=a.index, count=a.count,
+        zenoh=zenoh_options(a), robot=a.robot, source=a.source or ("replay" if a.replay or a.replay_fleet else "sim"),
+        replay=a.replay, topic=a.topic, interval=a.interval, world=a.world, index=a.index,
+        count=1 if a.count is None else a.count, replay_fleet=a.replay_fleet, replay_count=a.count,
         fleet_seed=a.fleet_seed, speed=a.speed, sensor=a.sensor, spread=a.spread, serial=a.serial,
         robot_config=a.robot_config, camera=a.camera, glyphs=a.glyphs, camera_fps=a.camera_fps,
         ceiling_height=a.ceiling_height, rate=a.rate, state_dir=a.state_dir, status=a.status, duration=a.duration,
@@ -340,7 +447,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def go() -> int:
         cfg = config_from_args(a)
-        name = cfg.robot or (cfg.replay[0].stem if cfg.replay else f"sim{cfg.index}")
+        name = cfg.robot or (cfg.replay[0].stem if cfg.replay else
+                             "fleet" if cfg.replay_fleet else f"sim{cfg.index}")
         setup_logging(a.log_level, f"robot[{name}]")
         return run(cfg)
 

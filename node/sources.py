@@ -80,47 +80,85 @@ class ReplaySource(MapSource):
     """Replays map files as a robot's map over time: stage k at ``k * interval`` s.
 
     All stages are read (and validated) up front, so a bad file stops the node at
-    start with one clear line, not in the middle of a run.
+    start with one clear line, not in the middle of a run. With ``lazy`` (map files
+    only: the many robots of one ``remmerg robot --replay-fleet`` process) only the
+    first stage is read up front, and each later one when it is due, so the process
+    holds one map per robot: a later file that cannot be read is logged and counted
+    (``bad_stages``), and the previous stage stays. ``phase`` (seconds, below
+    ``interval``) brings every stage after the first that much earlier, so robots
+    replayed side by side do not all publish in the same instant.
     """
 
     def __init__(self, paths: list[Path], *, interval: float = 2.0,
-                 topic: str | None = None) -> None:
+                 topic: str | None = None, lazy: bool = False, phase: float = 0.0) -> None:
         from remmerg.maps.mapio import read_map
         from remmerg.maps.rosbag import is_bag
 
         first = Path(paths[0]) if paths else None
+        self._paths: list[Path] = []
+        self.bad_stages = 0
         if first is not None and is_bag(first):
             self.name_hint, self._grids = _bag_stages(paths, topic)
-            self._init(interval)
+            self._init(interval, phase)
             return
         stages = replay_stages(paths)
         if not stages:
             raise MapFormatError("no map to replay")
-        self._grids = [read_map(p) for p in stages]
+        if lazy:
+            self._paths = stages
+            self._grids = [read_map(stages[0])]
+        else:
+            self._grids = [read_map(p) for p in stages]
         self.name_hint = first.name if first.is_dir() else first.stem  # type: ignore[union-attr]
-        self._init(interval)
+        self._init(interval, phase)
 
-    def _init(self, interval: float) -> None:
+    def _init(self, interval: float, phase: float = 0.0) -> None:
         self.interval = max(0.0, float(interval))
+        self.phase = float(phase) % self.interval if self.interval > 0 else 0.0
         self._t = 0.0
         self._k = -1
+        self._count = len(self._paths) or len(self._grids)
+        self._current: OccupancyGrid | None = None
 
     def advance(self, dt: float) -> bool:
         self._t += dt
-        due = len(self._grids) - 1 if self.interval == 0 else \
-            min(len(self._grids) - 1, int(self._t / self.interval))
+        last = self._count - 1
+        due = last if self.interval == 0 else \
+            min(last, int((self._t + self.phase) / self.interval))
         if due > self._k:
             self._k = due
-            return True
+            return self._load(due)
         return False
+
+    def _load(self, k: int) -> bool:
+        """Make stage ``k`` current; False when a lazily read file fails (kept: the last)."""
+        if not self._paths:
+            self._current = self._grids[k]
+            return True
+        first = self._grids.pop() if self._grids else None  # read up front; held once only
+        if k == 0 and first is not None:
+            self._current = first
+            return True
+        from remmerg.maps.mapio import read_map
+
+        try:
+            self._current = read_map(self._paths[k])
+        except (OSError, MapFormatError) as exc:
+            self.bad_stages += 1
+            log.warning("stage %s not replayed (the previous one stays): %s", self._paths[k], exc)
+            return False
+        return True
 
     @property
     def grid(self) -> OccupancyGrid | None:
-        return self._grids[self._k] if self._k >= 0 else None
+        return self._current
 
     @property
     def finished(self) -> bool:
-        return self._k == len(self._grids) - 1
+        return self._k == self._count - 1
+
+    def status(self) -> dict[str, Any]:
+        return {"bad_stages": self.bad_stages} if self.bad_stages else {}
 
 
 def _bag_stages(paths: list[Path], topic: str | None) -> tuple[str, list[OccupancyGrid]]:

@@ -108,7 +108,8 @@ class RemoteProposer(Proposer):
         #: running mean of a merge computed here; None until one was
         self.local_seconds: float | None = None
         self.counts = dict(sent=0, used=0, local=0, fallback=0, malformed=0, wrong=0,
-                           foreign=0, lost=0, late=0, overtaken=0, missing=0, bytes_sent=0)
+                           foreign=0, lost=0, late=0, overtaken=0, missing=0, bytes_sent=0,
+                           bytes_received=0)
         self._token_prefix = alive_key(fleet, "worker")[:-1]
         self._sub = session.liveliness().declare_subscriber(
             alive_key(fleet, "worker"), self._on_token, history=True)
@@ -179,7 +180,8 @@ class RemoteProposer(Proposer):
 
         def on_reply(reply: Any) -> None:
             if reply.ok is not None:
-                p.replies.append(reply.ok.payload.to_bytes())
+                p.replies.append(data := reply.ok.payload.to_bytes())
+                self.counts["bytes_received"] += len(data)
             else:
                 p.errors += 1
 

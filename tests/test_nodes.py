@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import msgpack
+import numpy as np
 import pytest
 from integration.conftest import write_fleet_maps
 from remmerg.node.merge_service import MergeService
@@ -72,6 +73,75 @@ def test_replay_source_steps_through_stages(maps, tmp_path):
     assert not src.advance(0.5)
     assert src.advance(0.6) and src.finished
     assert not src.advance(10.0)
+
+
+def _fleet_dir(tmp_path, maps, robots=("rb", "ra", "rc")):
+    """A fleet directory: each robot's stages are the maps from its index on."""
+    import shutil
+
+    for i, r in enumerate(robots):
+        d = tmp_path / "fleet" / r
+        d.mkdir(parents=True)
+        for k, m in enumerate(maps[i:] or maps[-1:]):
+            for suffix in (".yaml", ".pgm"):
+                shutil.copy(m.with_suffix(suffix), d / f"stage_{k:02d}{suffix}")
+    (tmp_path / "fleet" / "final").mkdir()  # the dataset layout's final maps: not a robot
+    return tmp_path / "fleet"
+
+
+def test_lazy_replay_reads_each_stage_when_due_and_shifts_by_its_phase(maps, tmp_path):
+    from remmerg.maps.mapio import read_map
+
+    src = ReplaySource(list(maps), interval=1.0, lazy=True, phase=0.25)
+    assert src.grid is None and src.advance(0.1)  # stage 0 at once, whatever the phase
+    assert src.grid.shape == read_map(maps[0]).shape
+    assert not src.advance(0.6)  # 0.7 s: stage 1 is due at 0.75 s
+    assert src.advance(0.1) and src.grid.shape == read_map(maps[1]).shape and not src.finished
+    maps[2].with_suffix(".pgm").rename(tmp_path / "gone.pgm")  # a later file disappears
+    try:
+        assert not src.advance(1.0) and src.bad_stages == 1 and src.status() == {"bad_stages": 1}
+        assert src.grid.shape == read_map(maps[1]).shape  # the previous stage stays
+    finally:
+        (tmp_path / "gone.pgm").rename(maps[2].with_suffix(".pgm"))
+    assert src.finished
+
+
+def test_fleet_sources_are_the_robot_directories_in_name_order(maps, tmp_path):
+    from remmerg.node.common import NodeUsageError
+    from remmerg.node.robot import fleet_sources
+
+    d = _fleet_dir(tmp_path, maps)
+    got = fleet_sources(d, None, 2.0)
+    assert [r for r, _ in got] == ["ra", "rb", "rc"]
+    assert [s.phase for _, s in got] == pytest.approx([0.0, 2 / 3, 4 / 3])
+    assert [r for r, _ in fleet_sources(d, 2, 2.0)] == ["ra", "rb"]
+    with pytest.raises(NodeUsageError, match="holds 3 robots"):
+        fleet_sources(d, 4, 2.0)
+    with pytest.raises(NodeUsageError, match="no ROBOT/stage"):
+        fleet_sources(d / "final", None, 2.0)
+
+
+def test_replay_fleet_flags_refuse_a_single_robot_source(tmp_path):
+    from remmerg.node.common import NodeUsageError
+    from remmerg.node.robot import _parser, config_from_args
+
+    cfg = config_from_args(_parser().parse_args(["--replay-fleet", str(tmp_path), "--robots", "5"]))
+    assert (cfg.replay_fleet, cfg.replay_count, cfg.source) == (tmp_path, 5, "replay")
+    assert config_from_args(_parser().parse_args([])).count == 1  # the simulated default
+    for bad in (["--replay", "x.yaml"], ["--robot", "r0"], ["--source", "sim"], ["--robots", "0"]):
+        with pytest.raises(NodeUsageError):
+            config_from_args(_parser().parse_args(["--replay-fleet", str(tmp_path), *bad]))
+
+
+def test_write_fleet_names_stages_in_order_past_99(tmp_path):
+    from remmerg.tools.dataset import Fleet, write_fleet
+
+    from remmerg.maps.grid import OccupancyGrid
+    from remmerg.maps.transform import Rigid2D
+    g = OccupancyGrid.from_states(np.zeros((4, 4), dtype=np.int8), 0.1)
+    write_fleet(Fleet({"r": g}, {"r": Rigid2D(0, 0, 0)}, {"r": [g] * 101}), tmp_path)
+    names = sorted(p.name for p in (tmp_path / "r").glob("stage_*.yaml"))
+    assert names[0] == "stage_000.yaml" and names[-1] == "stage_100.yaml" and len(names) == 101
 
 
 def test_robot_node_publishes_changes_at_most_at_its_rate(maps, tmp_path):

@@ -123,8 +123,11 @@ def _random_frame(rng: np.random.Generator, shift: float) -> Rigid2D:
 
 
 def _run(robots: dict[str, SimRobot], duration: float, stages: int, rate: float,
-         on_progress: Callable[[float], None] | None) -> dict[str, list[OccupancyGrid]]:
-    """Step all robots together; snapshot their maps at ``stages`` equal time steps."""
+         on_progress: Callable[[float], None] | None,
+         on_stage: Callable[[int, str, OccupancyGrid], None] | None = None,
+         ) -> dict[str, list[OccupancyGrid]]:
+    """Step all robots together; snapshot their maps at ``stages`` equal time steps
+    (handed to ``on_stage`` instead, when given: only the last one is kept)."""
     snapshots: dict[str, list[OccupancyGrid]] = {n: [] for n in robots}
     steps = max(1, int(round(duration * rate)))
     stage_at: dict[int, int] = {}  # step -> snapshots taken there (several if steps < stages)
@@ -133,12 +136,18 @@ def _run(robots: dict[str, SimRobot], duration: float, stages: int, rate: float,
         stage_at[i] = stage_at.get(i, 0) + 1
     per_second = max(1, int(round(rate)))
     dt = 1.0 / rate
+    taken = 0
     for i in range(1, steps + 1):
         for r in robots.values():
             r.step(dt)
         for _ in range(stage_at.get(i, 0)):
             for n, r in robots.items():
-                snapshots[n].append(r.map)
+                if on_stage is None:
+                    snapshots[n].append(r.map)
+                else:
+                    snapshots[n] = [r.map]
+                    on_stage(taken, n, snapshots[n][0])
+            taken += 1
         if on_progress is not None and (i % per_second == 0 or i == steps):
             on_progress(i / steps)
     return snapshots
@@ -149,7 +158,8 @@ def make_fleet(world: OccupancyGrid, n_robots: int, *, seed: int, duration: floa
                rate: float = DATASET_RATE, spread: float | None = None,
                noise: OdometryNoise | None = None, range_sensor: RangeSensor | None = None,
                frame_shift: float = 10.0, profiles: Sequence[RobotProfile] | None = None,
-               on_progress: Callable[[float], None] | None = None) -> Fleet:
+               on_progress: Callable[[float], None] | None = None,
+               on_stage: Callable[[int, str, OccupancyGrid], None] | None = None) -> Fleet:
     """Simulate ``n_robots`` mapping ``world`` for ``duration`` seconds.
 
     Parameters
@@ -181,6 +191,10 @@ def make_fleet(world: OccupancyGrid, n_robots: int, *, seed: int, duration: floa
         ``range_sensor``, ``resolution`` and ``noise``; a fleet that mixes sensors.
     on_progress
         Called with the fraction done after each simulated second.
+    on_stage
+        Called with (stage index, robot, map) for every snapshot, which the fleet then
+        does not keep (its ``stages`` hold the final map only): long fleets written
+        as they are simulated.
     """
     if n_robots < 1:
         raise ValueError(f"n_robots must be at least 1, got {n_robots}")
@@ -204,7 +218,8 @@ def make_fleet(world: OccupancyGrid, n_robots: int, *, seed: int, duration: floa
                  range_sensor=mix[i % len(mix)].sensor, map_frame=f)
         for i, (s, f, cs) in enumerate(zip(starts, frames, child_seeds, strict=True))
     ]
-    snapshots = _run(dict(zip(names, robots, strict=True)), duration, stages, rate, on_progress)
+    snapshots = _run(dict(zip(names, robots, strict=True)), duration, stages, rate, on_progress,
+                     on_stage)
     return Fleet(
         maps={n: s[-1] for n, s in snapshots.items()},
         truth={n: r.map_to_world for n, r in zip(names, robots, strict=True)},
@@ -224,8 +239,10 @@ def write_fleet(fleet: Fleet, out: str | Path, *, world_ref: str | None = None) 
         write_trinary(grid, root / "final" / f"{name}.yaml")
         stage_dir = root / name
         stage_dir.mkdir(exist_ok=True)
-        for k, g in enumerate(fleet.stages.get(name, [])):
-            write_trinary(g, stage_dir / f"stage_{k:02d}.yaml")
+        stages = fleet.stages.get(name, [])
+        width = max(2, len(str(len(stages) - 1)))  # names sort in stage order past 99
+        for k, g in enumerate(stages):
+            write_trinary(g, stage_dir / f"stage_{k:0{width}d}.yaml")
     ref = world_ref if world_ref is not None else fleet.world_path
     doc: dict[str, Any] = {"world": ref, "maps": {n: t.as_dict() for n, t in fleet.truth.items()}}
     if fleet.world_path is not None:
