@@ -1,6 +1,7 @@
 """Benchmark of the distributed service: end-to-end latency, bytes on the wire, merger CPU.
 
-``tools/bench service [--robots 4,16,32] [--duration 40] [--speed 2]`` starts, for
+``tools/bench service [--robots 4,16,32] [--duration 40] [--speed 2] [--workers 0,1,2]
+[--robots-from sim|replay]`` starts, for
 each fleet size, one merger process and N simulated robot node processes (the
 ``remmerg demo`` set-up, headless, on loopback), and subscribes itself like a
 viewer. For every robot map version it measures
@@ -88,6 +89,10 @@ class Probe:
         self.trees = 0
         self.map_bytes = 0
         self.tree_bytes = 0
+        self.tree_msgs = 0
+        self.robots = 0  # the fleet's size: when a tree first holds all of them in one
+        self.first_map: float | None = None
+        self.complete: float | None = None
         self.last_tree: Any = None
         self.subs = [session.declare_subscriber(map_key(fleet), self.box.on_sample),
                      session.declare_subscriber(tree_key(fleet), self.box.on_sample)]
@@ -101,10 +106,13 @@ class Probe:
             if key.endswith("/tree"):
                 if now >= self.warmup_until:
                     self.tree_bytes += len(payload)
+                    self.tree_msgs += 1
                 self._tree(decode_tree(payload), now)
                 continue
             m = decode_map(payload)
             self.maps[m.robot] = m
+            if self.first_map is None:
+                self.first_map = now
             if m.stamp >= self.warmup_until:
                 self.stamps[(m.robot, m.version)] = m.stamp
                 self.pending.add((m.robot, m.version))
@@ -117,6 +125,8 @@ class Probe:
 
         self.trees += 1
         self.last_tree = tree
+        if self.complete is None and self.robots and tree.largest >= self.robots:
+            self.complete = received
         done = {(r, v) for (r, v) in self.pending if tree.map_versions.get(r, -1) >= v}
         if not done:
             return
@@ -280,6 +290,7 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
         sampler = Sampler(launcher, sample)
         with open_session(opts) as session:
             probe = Probe(session, FLEET, time.time() + warmup, render)
+            probe.robots = n
             merger_pid = launcher.procs[0][1].pid
             end = time.monotonic() + warmup + duration
             cpu0, it0, att0, stop0, done0, work0, own0 = None, 0, 0, 0, 0, {}, 0.0
@@ -316,7 +327,10 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
     shutil.rmtree(work, ignore_errors=True)  # a finished run leaves nothing behind
     wcpu = sampler.cpu("workers")
     mem = {g: sampler.memory(g) for g in ("merger", "workers", "robots")}
-    return {"robots": n, **_figures(probe), "iterations": iters,
+    window = {k: v - work0.get(k, 0) for k, v in used.items()}
+    return {"robots": n, **_figures(probe), "iterations": iters, "work_window": window,
+            "to_one_tree_s": None if probe.complete is None or probe.first_map is None
+            else probe.complete - probe.first_map,
             "robots_from": "replay" if replay else "sim", "duration": duration,
             "cpu_per_iter": cpu / iters if iters else float("nan"),
             "merger_cpu_share": cpu / duration, "errors": errors, "stopped_early": stopped,
@@ -330,6 +344,8 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
             "bench_cpu_share": own / duration,
             "map_bytes_per_s": probe.map_bytes / duration,
             "tree_bytes_per_s": probe.tree_bytes / duration,
+            "tree_bytes_mean": probe.tree_bytes / probe.tree_msgs if probe.tree_msgs else float("nan"),
+            "map_bytes_mean": probe.map_bytes / len(probe.sizes) if probe.sizes else float("nan"),
             "work_bytes_out_per_s": (used.get("bytes_sent", 0) - work0.get("bytes_sent", 0)) / duration,
             "work_bytes_in_per_s": (used.get("bytes_received", 0)
                                     - work0.get("bytes_received", 0)) / duration,
@@ -395,12 +411,14 @@ def _mem(r: dict[str, Any], key: str, group: str) -> str:
 
 def _scale_table(rows: list[dict[str, Any]]) -> str:
     """Per fleet size and worker count: CPU shares, rates, per-merge CPU, wire, memory."""
-    lines = ["| robots | robots from | workers | s | to tree p50 / p95 (s) | CPU share merger / "
+    lines = ["| robots | robots from | workers | s | all in one tree after (s) | to tree p50 / p95 (s) "
+             "| CPU share merger / "
              "per worker / robots / subscriber | attempts / s | merges / s per worker | CPU s per worker "
              "merge | merger CPU s per attempt | maps / trees / work out / work in (KB/s) "
              "| merger RSS MiB start -> end (slope / 10 min) | worker RSS | robots RSS | load avg |",
-             "|" + "---|" * 15]
+             "|" + "---|" * 16]
     for r in rows:
+        one = r.get("to_one_tree_s")
         la = [x[0] for x in (r.get("loads") or [[r["load"]]])]
         w = bool(r["workers"])
         wshare = f"{100 * r['worker_cpu_share']:.0f}" if w else "-"
@@ -410,7 +428,7 @@ def _scale_table(rows: list[dict[str, Any]]) -> str:
                                        "work_bytes_out_per_s", "work_bytes_in_per_s")]
         lines.append(
             f"| {r['robots']} | {r['robots_from']} | {r['workers']} | {r['duration']:.0f} | "
-            f"{r['tree_p50']:.2f} / {r['tree_p95']:.2f} | "
+            f"{'-' if one is None else f'{one:.0f}'} | {r['tree_p50']:.2f} / {r['tree_p95']:.2f} | "
             f"{100 * r['merger_cpu_share']:.0f} / {wshare} / {100 * r['robots_cpu_share']:.0f} / "
             f"{100 * r.get('bench_cpu_share', float('nan')):.0f} % | "
             f"{r['attempts_per_s']:.2f} | {wrate} | {wcost} | {r['merger_cpu_per_attempt']:.2f} | "
@@ -468,7 +486,16 @@ def _codec_table(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``tools/bench service``."""
-    p = argparse.ArgumentParser(prog="tools/bench service", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="tools/bench service", description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="With --robots-from replay one process publishes the recorded maps of N robots\n"
+               "(each its own key, versions and liveliness token), so what is measured is the\n"
+               "merger and the workers, not N simulators (see the module doc).\n\n"
+               "examples:\n"
+               "  tools/bench service --robots 4,16,32\n"
+               "  nice -n 10 tools/bench service --robots-from replay --robots 16,32,64 "
+               "--workers 0,1,2 \\\n      --duration 600 --warmup 20 --no-render --json")
     p.add_argument("--robots", default="4,16,32", help="comma-separated fleet sizes")
     p.add_argument("--duration", type=float, default=40.0, help="measured seconds per size")
     p.add_argument("--warmup", type=float, default=10.0, help="seconds skipped at start")
