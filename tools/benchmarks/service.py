@@ -45,7 +45,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
+import signal
 import sys
 import tempfile
 import threading
@@ -93,6 +95,7 @@ class Probe:
         self.robots = 0  # the fleet's size: when a tree first holds all of them in one
         self.first_map: float | None = None
         self.complete: float | None = None
+        self.largest_seen: list[int] = []  # of every tree in the measured window
         self.last_tree: Any = None
         self.subs = [session.declare_subscriber(map_key(fleet), self.box.on_sample),
                      session.declare_subscriber(tree_key(fleet), self.box.on_sample)]
@@ -127,6 +130,8 @@ class Probe:
         self.last_tree = tree
         if self.complete is None and self.robots and tree.largest >= self.robots:
             self.complete = received
+        if received >= self.warmup_until:
+            self.largest_seen.append(tree.largest)
         done = {(r, v) for (r, v) in self.pending if tree.map_versions.get(r, -1) >= v}
         if not done:
             return
@@ -172,6 +177,7 @@ class Sampler:
     def __init__(self, launcher: Any, every: float) -> None:
         self.launcher, self.every = launcher, every
         self.rows: list[dict[str, Any]] = []
+        self.probe: Probe | None = None
         self.next = 0.0
         self.t0 = 0.0
 
@@ -189,6 +195,8 @@ class Sampler:
         for group, pids in _groups(self.launcher).items():
             row[f"{group}_mb"] = [round(_rss_mb(pid), 1) for pid in pids]
             row[f"{group}_cpu"] = round(sum(_proc_cpu(pid) for pid in pids), 2)
+        if self.probe is not None and self.probe.last_tree is not None:
+            row["largest"] = self.probe.last_tree.largest
         self.rows.append(row)
 
     def memory(self, group: str) -> tuple[float, float, float]:
@@ -237,8 +245,11 @@ def replay_fleet(world: str, robots: int, seconds: float, speed: float, seed: in
     stages = max(REPLAY_MIN_SECONDS, int(seconds + 0.999))
     name = f"{Path(world).stem}_r{robots}_s{seed}_sp{speed:g}_st{stages}"
     out = REPLAY_CACHE / name
-    if (out / "truth.json").is_file():
-        return out
+    # a recording of more robots or more stages serves too (its first robots, stages)
+    for have in sorted(REPLAY_CACHE.glob(f"{Path(world).stem}_r*_s{seed}_sp{speed:g}_st*")):
+        r, st = (int(x) for x in re.findall(r"_r(\d+)_s\d+_sp[^_]+_st(\d+)$", have.name)[0])
+        if r >= robots and st >= stages and (have / "truth.json").is_file():
+            return have
     tmp = REPLAY_CACHE / f".{name}.{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     width = len(str(stages - 1))
@@ -251,8 +262,12 @@ def replay_fleet(world: str, robots: int, seconds: float, speed: float, seed: in
 
     for i in range(robots):
         (tmp / f"robot{i:02d}").mkdir(parents=True)
-    fleet = make_fleet(read_map(world, require_known=True), robots, seed=seed,
-                       duration=speed * stages, stages=stages, on_stage=write)
+    try:
+        fleet = make_fleet(read_map(world, require_known=True), robots, seed=seed,
+                           duration=speed * stages, stages=stages, on_stage=write)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     (tmp / "truth.json").write_text(json.dumps(
         {"world": world, "maps": {n: t.as_dict() for n, t in fleet.truth.items()},
          **fleet.meta}, indent=1) + "\n")
@@ -291,6 +306,7 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
         with open_session(opts) as session:
             probe = Probe(session, FLEET, time.time() + warmup, render)
             probe.robots = n
+            sampler.probe = probe
             merger_pid = launcher.procs[0][1].pid
             end = time.monotonic() + warmup + duration
             cpu0, it0, att0, stop0, done0, work0, own0 = None, 0, 0, 0, 0, {}, 0.0
@@ -331,6 +347,9 @@ def run_size(n: int, *, duration: float, warmup: float, speed: float, t_max: flo
     return {"robots": n, **_figures(probe), "iterations": iters, "work_window": window,
             "to_one_tree_s": None if probe.complete is None or probe.first_map is None
             else probe.complete - probe.first_map,
+            "largest_min": min(probe.largest_seen, default=0),
+            "all_in_one_share": sum(x >= n for x in probe.largest_seen) / len(probe.largest_seen)
+            if probe.largest_seen else float("nan"),
             "robots_from": "replay" if replay else "sim", "duration": duration,
             "cpu_per_iter": cpu / iters if iters else float("nan"),
             "merger_cpu_share": cpu / duration, "errors": errors, "stopped_early": stopped,
@@ -484,6 +503,10 @@ def _codec_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``tools/bench service``."""
     p = argparse.ArgumentParser(
@@ -521,6 +544,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--codec", nargs="*", type=Path, default=None, metavar="MAP.yaml",
                    help="only the wire-size table of these maps (default: ../shared/maps)")
     a = p.parse_args(argv)
+    # SIGTERM or SIGINT (ignored by default in a background job) end the run as Ctrl-C
+    # does: the fleet's processes are stopped by pid, the logs kept.
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, _interrupt)
     if a.codec is not None:
         from remmerg.tools.demo import default_world
 
