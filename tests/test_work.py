@@ -131,3 +131,18 @@ def test_the_plan_is_the_attempts_the_engine_then_makes(pair):
             hits += bool(plan)
             assert plan and what == plan.pop(0)  # the attempt is the plan's next one
     assert made >= 3 and hits == made
+
+
+def test_an_iteration_told_to_stop_plans_nothing_for_the_workers(pair):
+    """A caller that wants the iteration over (new maps waiting) gets no attempt, so no
+    plan either: the requests would be stale before the next iteration."""
+    a, b = pair
+    eng = Engine(EngineParams())
+    rec = _Recorder()
+    eng.proposer = rec
+    for k, g in {"m0": a, "m1": b}.items():
+        eng.update_map(k, g, 1)
+    eng.iterate(None, should_stop=lambda: True)
+    assert rec.log == []
+    eng.iterate(None)
+    assert rec.log and rec.log[0][0] == "plan"

@@ -179,8 +179,12 @@ class Engine:
         budget = self.params.t_max if t_max is None else t_max
         s = merge_count(n, budget, self.t_lok)
         attempts = 0
-        self._prefetch(s)
-        while attempts < s and not (should_stop is not None and should_stop()):
+        done = s <= 0 or (should_stop is not None and should_stop())
+        if not done:
+            # no plan for an iteration that ends here: rendering and hashing its
+            # requests would cost the merger what its workers then compute for nothing
+            self._prefetch(s)
+        while not done:
             before = len(self.tree.hypotheses)
             pair = self._next_pair()
             if pair is not None:
@@ -194,6 +198,7 @@ class Engine:
                 self._prefetch(s - attempts)  # the items changed: plan again
                 if progress is not None:
                     progress(events)
+            done = attempts >= s or (should_stop is not None and should_stop())
         if self.params.settle_cycles and self._alternatives and not (
                 should_stop is not None and should_stop()):
             before = len(self.tree.hypotheses)

@@ -196,7 +196,8 @@ class Sampler:
             row[f"{group}_mb"] = [round(_rss_mb(pid), 1) for pid in pids]
             row[f"{group}_cpu"] = round(sum(_proc_cpu(pid) for pid in pids), 2)
         if self.probe is not None and self.probe.last_tree is not None:
-            row["largest"] = self.probe.last_tree.largest
+            t = self.probe.last_tree
+            row.update(largest=t.largest, rejected=len(t.rejected), history=len(t.history))
         self.rows.append(row)
 
     def memory(self, group: str) -> tuple[float, float, float]:
