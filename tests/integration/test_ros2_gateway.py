@@ -146,7 +146,14 @@ def test_gateways_publish_the_merged_map_and_tf_in_both_layouts(rig, tmp_path):
             if set(trs) != {f"{m}/map" for m in full[0]} or not all(
                     trs[f"{m}/map"].close_to(p, dist=1e-9, angle=1e-9) for m, p in full[0].items()):
                 return None
-            got[kind] = (trs, rosmsg.decode_occupancy_grid(seen.latest[mkey]))
+            grid, frame = rosmsg.decode_occupancy_grid(seen.latest[mkey])
+            # The map and the TF are separate messages: wait until the latest map
+            # is the one of the latest tree too (the TF can arrive first).
+            want = render_global(grids, full[0])
+            if not (np.array_equal(grid.states(), want.states())
+                    and grid.origin.close_to(want.origin, dist=1e-6, angle=1e-9)):
+                return None
+            got[kind] = (trs, (grid, frame))
         return full[0], got
 
     poses, got = wait_for(converged, 120, "the three maps merged and published in both layouts",
