@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from remmerg.local_merging.evalim import MIN_RULE_CELL
 from remmerg.maps.grid import UNKNOWN, OccupancyGrid
 from remmerg.maps.transform import Rigid2D
 
@@ -21,9 +22,9 @@ __all__ = ["GROSS", "Judge", "centroid", "error", "largest_connected"]
 #: few cells of the robots' own odometry drift.
 GROSS = (20.0, 10.0)
 #: Errors count cells of the right map, but never cells finer than this (metres):
-#: the unit of EvaLIM's tolerance (``remmerg.local_merging.evalim.MIN_RULE_CELL``),
-#: so that "3 cells" means the same on a 0.03 m map as on a 0.05 m one.
-MIN_CELL = 0.05
+#: the unit of EvaLIM's tolerance, so that "3 cells" means the same on a 0.03 m map
+#: as on a 0.05 m one.
+MIN_CELL = MIN_RULE_CELL
 
 
 def centroid(grid: OccupancyGrid) -> np.ndarray:
