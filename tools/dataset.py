@@ -103,9 +103,11 @@ class RobotProfile:
 #: A fleet mixing sensors, ranges, noise levels and resolutions: a short-range
 #: sensor (the dataset default), a noisier 8 m lidar, and a 6 m sensor mapping at
 #: 0.1 m with worse odometry and rarer absolute fixes.
+LIDAR_PROFILE = RobotProfile(RangeSensor(max_range=8.0, beams=360, rate=5.0, sigma=0.03))
+
 MIXED_PROFILES = (
     RobotProfile(DATASET_SENSOR),
-    RobotProfile(RangeSensor(max_range=8.0, beams=360, rate=5.0, sigma=0.03)),
+    LIDAR_PROFILE,
     RobotProfile(RangeSensor(max_range=6.0, beams=240, rate=5.0, sigma=0.02), 0.1,
                  OdometryNoise(scale_sigma=0.003, base_sigma=0.003, wheel_sigma=0.003,
                                glyph_interval=10.0)),

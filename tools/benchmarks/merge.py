@@ -1,7 +1,8 @@
 """Benchmark of the ReMMerg engine: ``tools/bench merge [--json] [...]``.
 
 Part 1, quality (thesis 5.2-5.3): fleets of simulated robots (3-7 by default; one
-3.5 m sensor, or with ``--mixed`` three kinds of robot in turn) mapping each world
+3.5 m sensor; with ``--mixed`` three kinds of robot in turn; with ``--lidar``
+every robot an 8 m lidar) mapping each world
 of a map set of ../shared/maps (``--set``: ``dev`` to tune on, ``heldout`` to report
 on, ``old`` = sessions 1-3's seven maps; ``tools.dataset.make_fleet``, cached on
 disk), merged by the engine from their final maps (one feed, ``--steps``
@@ -123,15 +124,18 @@ FLEET_CACHE = Path("/tmp/remmerg-bench-fleets")
 
 
 def fleet_for(world: str, robots: int, seed: int, duration: float, stages: int,
-              mixed: bool = False, resolution: float | None = None) -> Any:
+              kind: str = "short", resolution: float | None = None) -> Any:
     """The dataset fleet of ``world`` (cached on disk: simulating one takes seconds);
-    ``mixed``: robots of ``tools.dataset.MIXED_PROFILES`` in turn; ``resolution``:
-    the robots' maps at this resolution (None: the world's)."""
+    ``kind``: ``short`` (every robot the dataset's 3.5 m sensor), ``mixed`` (robots of
+    ``tools.dataset.MIXED_PROFILES`` in turn) or ``lidar`` (every robot the mixed
+    fleets' 8 m lidar, ``LIDAR_PROFILE``); ``resolution``: the robots' maps at this
+    resolution (None: the world's)."""
     import pickle
 
-    from remmerg.tools.dataset import MIXED_PROFILES, make_fleet
+    from remmerg.tools.dataset import LIDAR_PROFILE, MIXED_PROFILES, make_fleet
 
-    tag = ("_mixed" if mixed else "") + (f"_res{resolution:g}" if resolution else "")
+    profiles = {"short": None, "mixed": MIXED_PROFILES, "lidar": (LIDAR_PROFILE,)}[kind]
+    tag = ("" if kind == "short" else f"_{kind}") + (f"_res{resolution:g}" if resolution else "")
     # Pickles name their classes' modules: one cache per package layout.
     layout = OccupancyGrid.__module__.replace(".", "-")
     path = FLEET_CACHE / layout / f"{world}_r{robots}_s{seed}_d{duration:.0f}_st{stages}{tag}.pkl"
@@ -141,7 +145,7 @@ def fleet_for(world: str, robots: int, seed: int, duration: float, stages: int,
             return pickle.load(f)
     grid = read_map(next((MAPS / world).glob("*.yaml")), require_known=True)
     fleet = make_fleet(grid, robots, seed=seed, duration=duration, stages=stages,
-                       resolution=resolution, profiles=MIXED_PROFILES if mixed else None)
+                       resolution=resolution, profiles=profiles)
     fleet.world = None  # the world is re-read when needed; keep the cache small
     tmp = path.with_suffix(".tmp")
     with tmp.open("wb") as f:
@@ -181,7 +185,7 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace,
               final: bool = False) -> FleetResult:
     """One fleet merged by the engine: its staged maps (``final`` False) or only its
     final maps, fed once (as ``remmerg merge final/*.yaml``)."""
-    fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.mixed, args.resolution)
+    fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.kind, args.resolution)
     judge = Judge(fleet, args.tol_cells, args.tol_deg)
     params = engine_params(args, seed)
     eng = Engine(params)
@@ -254,7 +258,7 @@ def quality(args: argparse.Namespace) -> list[FleetResult]:
     jobs = [(w, r, s, args, f) for f in modes for w, r, s in fleet_specs(args)]
     # Simulate (and cache) the fleets first, one process each.
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        list(pool.map(fleet_for, *zip(*[(w, r, s, args.duration, args.stages, args.mixed, args.resolution)
+        list(pool.map(fleet_for, *zip(*[(w, r, s, args.duration, args.stages, args.kind, args.resolution)
                                          for w, r, s in fleet_specs(args)], strict=True)))
         out = []
         for r in pool.map(_run_one, jobs):
@@ -389,7 +393,7 @@ def pair_rule(args: argparse.Namespace) -> dict[str, int]:
 
     out = dict(pairs=0, accepted=0, shared=0, right_shared=0, right_accepted=0, false=0, gross=0)
     for world, robots, seed in fleet_specs(args):
-        fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.mixed, args.resolution)
+        fleet = fleet_for(world, robots, seed, args.duration, args.stages, args.kind, args.resolution)
         params = engine_params(args, seed)
         opts, rule = params.merge_options(), params.accept_rule(params.threshold)
         judge_t = Judge(fleet, args.tol_cells, args.tol_deg)
@@ -465,9 +469,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", default="staged,final",
                    help="staged (stages fed in turn), final (final maps fed once), or both "
                         "(default staged,final)")
-    p.add_argument("--mixed", action="store_true",
-                   help="fleets mixing sensors, ranges, noise and resolutions "
-                        "(tools.dataset.MIXED_PROFILES) instead of one short-range sensor")
+    kinds = p.add_mutually_exclusive_group()
+    kinds.add_argument("--mixed", dest="kind", action="store_const", const="mixed",
+                       help="fleets mixing sensors, ranges, noise and resolutions "
+                            "(tools.dataset.MIXED_PROFILES) instead of one short-range sensor")
+    kinds.add_argument("--lidar", dest="kind", action="store_const", const="lidar",
+                       help="fleets whose every robot has the mixed fleets' 8 m lidar "
+                            "(tools.dataset.LIDAR_PROFILE)")
+    p.set_defaults(kind="short")
     p.add_argument("--resolution", type=float, default=None, metavar="M",
                    help="the robots map at M metres per cell (default: the world's); the same "
                         "fleets at another scale, e.g. 0.03, test that the rule is scale-correct")
@@ -538,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.pair_rule:
         r = pair_rule(args)
         print(f"merger {args.merger}, set {args.set}, seeds {args.first_seed}-"
-              f"{args.first_seed + args.seeds - 1}{', mixed' if args.mixed else ''}\n")
+              f"{args.first_seed + args.seeds - 1}{'' if args.kind == 'short' else ', ' + args.kind}\n")
         print("| pairs | accepted | right bests accepted (pairs sharing >= 20 %) | "
               "false accepts | of them gross |\n|---|---|---|---|---|")
         print(f"| {r['pairs']} | {r['accepted']} | {r['right_accepted']} of {r['right_shared']} "
@@ -552,7 +561,7 @@ def main(argv: list[str] | None = None) -> int:
           f"min constraint {args.min_constraint}, "
           f"rival probes {not args.no_probe} (other fits {args.probe_fits}), re-judge at growth {args.recheck_guard}, rival mergers {args.rival_mergers}, "
           f"rival overlap {args.rival_overlap}, retune {not args.no_retune}, "
-          f"{args.stages} stages x {args.steps} steps, duration {args.duration:.0f} s\n")
+          f"{args.stages} stages x {args.steps} steps, duration {args.duration:.0f} s, robots {args.kind}\n")
     if rows:
         print_quality(rows)
     sp = {} if args.skip_speed else speed(args)
