@@ -10,6 +10,7 @@ import pytest
 from remmerg.local_merging.acceptance import AcceptRule, Verdict, best_rival, guard, judge
 from remmerg.local_merging.local_merger import Candidate, MergeOptions, MergeResult
 from remmerg.local_merging.rivals import half_turn
+from remmerg.maps.grid import FREE, OCCUPIED, OccupancyGrid
 from remmerg.maps.transform import Rigid2D
 from tests.test_rivals import PERIOD, RES, aisles, asymmetric_room, symmetric_room, window
 
@@ -207,3 +208,82 @@ def test_an_ambiguous_refusal_keeps_its_alternatives_for_the_fleet():
     (best, s0), *others = v.alternatives
     assert best == res.best.transform and s0 == res.best.score and others
     assert all(s >= s0 - 0.1 for _, s in others)
+
+
+def cluttered_room(seed: int) -> np.ndarray:
+    """A walled room with 25 random blocks: nothing in it repeats, so every
+    placement but the true one scores well below it."""
+    rng = np.random.default_rng(seed)
+    w = np.full((60, 100), FREE, np.int8)
+    w[0, :] = w[-1, :] = OCCUPIED
+    w[:, 0] = w[:, -1] = OCCUPIED
+    for _ in range(25):
+        r, c = rng.integers(4, 52), rng.integers(4, 92)
+        h, wide = rng.integers(2, 6), rng.integers(2, 6)
+        w[r:r + h, c:c + wide] = OCCUPIED
+    return w
+
+
+def drifted(seed: int, col: int, rows: int, first: int = 10
+            ) -> tuple[OccupancyGrid, OccupancyGrid, MergeResult]:
+    """Map A, and map B of the same room (its columns from ``first`` on) drifted:
+    its columns from ``col`` on are ``rows`` cells off (as a robot's map bends with
+    its odometry); the true placement, scored, as the one candidate."""
+    w = cluttered_room(seed)
+    a, b = window(w, 0, 100), window(w, first, 100, frame_x=3.0)
+    states = b.states().copy()
+    states[:, col:] = np.roll(states[:, col:], rows, axis=0)
+    b = OccupancyGrid.from_states(states, b.resolution, b.origin)
+    return a, b, one(a, b, Rigid2D(3.0, 0.0, 0.0))
+
+
+def test_a_decisive_best_under_the_threshold_is_accepted_with_the_floor():
+    a, b, res = drifted(6, 45, 3)
+    assert res.best is not None and 0.85 <= res.best.score < 0.95
+    v = judge(a, b, res, AcceptRule(rival_mergers=()))
+    assert v.accepted and v.refusal == "" and v.threshold == AcceptRule().decisive_floor
+    assert v.rival is not None and (1 - v.rival) >= 3 * (1 - res.best.score)
+    assert "decisive under the threshold" in v.reason
+    # Off, or with the thesis's rule, the threshold alone decides.
+    assert not judge(a, b, res, AcceptRule(rival_mergers=(), decisive_floor=0.0)).accepted
+    assert not judge(a, b, res, AcceptRule.thesis()).accepted
+
+
+def test_a_best_under_the_threshold_with_a_close_rival_is_not_reached():
+    a, b, res = drifted(5, 45, 5)
+    assert res.best is not None and 0.85 <= res.best.score < 0.95
+    v = judge(a, b, res, AcceptRule(rival_mergers=()))
+    assert not v.accepted and v.refusal == "" and v.threshold == 0.95
+    assert "not decisive" in v.reason and "< threshold" in v.reason
+
+
+def test_under_the_floor_nothing_is_decisive():
+    rule = AcceptRule()
+    assert rule.decides_below(0.90) and not rule.decides_below(0.84)
+    assert not rule.decides_below(0.96)  # at or above the threshold: the usual rule
+    assert not AcceptRule(ambiguity=0.0).decides_below(0.9)  # no guards, no margin test
+    assert rule.decisive(0.9, None) is None
+    assert rule.decisive(0.9, 0.7) == pytest.approx(3.0)
+    assert rule.decisive(1.0, 0.9) == pytest.approx(0.1 / 0.005)  # disagreement floored
+
+
+def test_the_engine_keeps_a_decisive_merge_at_the_floor_while_it_stays_decisive():
+    from tests.test_rivals import merge_once
+
+    a, b, res = drifted(6, 45, 3)
+    assert res.best is not None
+    engine = merge_once(a, b, res.best.transform, rival_mergers=())
+    (h,) = engine.tree.hypotheses.values()
+    assert h.score < 0.95 and h.threshold == AcceptRule().decisive_floor
+    assert any(e.kind == "accept" and "decisive" in e.reason for e in engine.log)
+    # The same merge with the threshold alone is rejected as a proposal.
+    off = merge_once(a, b, res.best.transform, rival_mergers=(), decisive_floor=0.0)
+    assert not off.tree.hypotheses
+    assert [e.kind for e in off.rejected.for_pair("A", "B")] == ["proposal"]
+    # Its re-judging on grown maps asks it to stay decisive: B grows by 10 columns
+    # and its drift with it; the score stays over the floor, the margin is gone.
+    worse = drifted(6, 30, 4, first=0)[1]
+    engine.update_map("B", worse, 1)
+    engine.iterate()
+    assert not engine.tree.hypotheses
+    assert any(e.kind == "delete" for e in engine.log)

@@ -204,7 +204,8 @@ def parse_config(argv: list[str] | None) -> MergeConfig:
                           component_merging=a.component_merging, t_max=a.t_max,
                           merger=merger, seed=a.seed, ambiguity=a.ambiguity,
                           accept_overlap=a.accept_overlap, min_constraint=a.min_constraint,
-                          recheck_guard=a.recheck_guard, ambiguity_ratio=a.ambiguity_ratio)
+                          recheck_guard=a.recheck_guard, ambiguity_ratio=a.ambiguity_ratio,
+                          decisive_floor=a.decisive_floor)
     return MergeConfig(robots, a.steps, params, a.out, a.log, a.json, a.quiet)
 
 

@@ -71,11 +71,13 @@ class PairConfig:
     accept_overlap: float = AcceptRule().accept_overlap
     min_constraint: float = AcceptRule().min_constraint
     ambiguity_ratio: float = AcceptRule().ambiguity_ratio
+    decisive_floor: float = AcceptRule().decisive_floor
 
     def rule(self) -> AcceptRule:
         return AcceptRule(threshold=self.threshold, ambiguity=self.ambiguity,
                           accept_overlap=self.accept_overlap, min_constraint=self.min_constraint,
-                          ambiguity_ratio=self.ambiguity_ratio)
+                          ambiguity_ratio=self.ambiguity_ratio,
+                          decisive_floor=self.decisive_floor)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -138,7 +140,7 @@ def parse_config(argv: list[str] | None) -> PairConfig:
         raise UsageError(f"unknown merger {merger!r}; available: {', '.join(available_mergers())}")
     return PairConfig(a.map_a, a.map_b, a.hset, a.dmax, a.threshold, merger, a.time_budget,
                       a.json, a.quiet, a.ambiguity, a.accept_overlap, a.min_constraint,
-                      a.ambiguity_ratio)
+                      a.ambiguity_ratio, a.decisive_floor)
 
 
 def run(config: PairConfig) -> tuple[MergeResult, Verdict]:

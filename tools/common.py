@@ -47,8 +47,8 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def add_guard_options(p: argparse.ArgumentParser) -> None:
-    """``--ambiguity``, ``--accept-overlap``, ``--min-constraint`` and
-    ``--ambiguity-ratio``: the guards of
+    """``--ambiguity``, ``--accept-overlap``, ``--min-constraint``,
+    ``--ambiguity-ratio`` and ``--decisive-floor``: the guards of
     the acceptance rule (:class:`remmerg.local_merging.acceptance.AcceptRule`), shared by ``pair``
     and ``merge``."""
     from remmerg.local_merging.acceptance import AcceptRule
@@ -68,12 +68,17 @@ def add_guard_options(p: argparse.ArgumentParser) -> None:
                    help="a rival within the --ambiguity margin is still not ambiguous when it "
                         "leaves R times the best's disagreement (1 - score) unexplained "
                         f"(default {rule.ambiguity_ratio}; 0: the fixed margin alone)")
+    p.add_argument("--decisive-floor", type=float, default=rule.decisive_floor, metavar="S",
+                   help="a best scoring at least S but under the threshold is accepted when it "
+                        "passes every guard and its best distinct rival leaves R "
+                        "(--ambiguity-ratio) times its disagreement: the evidence of a noisier "
+                        f"sensor's maps (default {rule.decisive_floor}; 0: the threshold alone)")
 
 
 def check_guard_options(a: argparse.Namespace) -> None:
     """UsageError unless the guard options of :func:`add_guard_options` lie in [0, 1]."""
     for flag, v in (("--ambiguity", a.ambiguity), ("--accept-overlap", a.accept_overlap),
-                    ("--min-constraint", a.min_constraint)):
+                    ("--min-constraint", a.min_constraint), ("--decisive-floor", a.decisive_floor)):
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
             raise UsageError(f"{flag} must lie in [0, 1], got {v}")
     if not (math.isfinite(a.ambiguity_ratio) and a.ambiguity_ratio >= 0.0):

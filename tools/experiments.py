@@ -37,6 +37,7 @@ from typing import Any
 from remmerg.errors import MapFormatError
 from remmerg.global_merging.engine import Engine, EngineParams
 from remmerg.global_merging.events import Event
+from remmerg.local_merging.acceptance import DEFAULT_DECISIVE_FLOOR
 from remmerg.local_merging.local_merger import LocalMerger, get_merger
 from remmerg.local_merging.memo import MemoMerger
 from remmerg.maps.grid import OccupancyGrid
@@ -63,11 +64,13 @@ INEXACT = (3.0, 3.0)
 #: the installed EngineParams lacks are left out; everything else keeps its default.
 THESIS_RULE: dict[str, Any] = {"ambiguity": 0.0, "accept_overlap": 0.0, "min_constraint": 0.0,
                                "recheck_guard": 0.0, "recheck_refine": False,
-                               "settle_cycles": False, "keep_margin": 0.0}
+                               "settle_cycles": False, "keep_margin": 0.0,
+                               "decisive_floor": 0.0}
 
 #: Comparisons at the chosen parameters (name -> EngineParams overrides).
 VARIANTS: dict[str, dict[str, Any]] = {
     "adaptive": {"adaptive": True},
+    "decisive": {"decisive_floor": DEFAULT_DECISIVE_FLOOR},
     "components": {"component_merging": True},
     "thesis-rule": THESIS_RULE,
     "thesis-rule-adaptive": {**THESIS_RULE, "adaptive": True},
@@ -96,9 +99,11 @@ class Config:
 
     def params(self) -> EngineParams:
         over = known_overrides(VARIANTS.get(self.variant, {}))
-        # The thesis's sweep (5.2) is with the fixed threshold; "adaptive" is a variant.
+        # The thesis's sweep (5.2) is with the fixed threshold, and hval_min is where
+        # acceptance starts: "adaptive" and "decisive" (a decisive best under the
+        # threshold is accepted, the project's default since session 6) are variants.
         base = EngineParams(d_max=self.d_max, threshold=self.threshold, hset=self.hset,
-                            merger=self.merger, adaptive=False)
+                            merger=self.merger, adaptive=False, decisive_floor=0.0)
         return replace(base, **over)
 
 

@@ -315,13 +315,18 @@ class Engine:
                     for e in self.rejected.for_pair(h.left, h.right)]
         fresh = self.merger.propose(a, b, rejected, self._options)
         mine = Candidate(h.transform, r.score, r.s_occ, r.s_free, r.overlap_cells, h.merger)
-        rule = self.params.accept_rule(h.threshold)
+        # The rule at the threshold of the items' size (a decisive hypothesis keeps
+        # the lower floor as its own threshold, and must stay decisive to hold).
+        rule = self.params.accept_rule(max(h.threshold, self.params.threshold_for(
+            self.tree.size(h.left) + self.tree.size(h.right))))
         verdict = judge(a, b, MergeResult((mine, *fresh.candidates), merger=h.merger), rule,
                         options=self._options, rejected=rejected,
                         reference_area=self._reference_area(h.left, h.right),
                         evaluate=self._evaluator(h.left, h.right).evaluate, cell=self._cell(h.left),
                         extra=self._doubted(h.left, h.right, h.threshold - rule.ambiguity,
                                             fresh.skipped))
+        if mine.score < rule.threshold and not verdict.accepted:
+            return verdict.note or "no longer decisive"
         return verdict.refusal if verdict.refusal.startswith("ambiguous") else ""
 
     def _delete(self, hid: str, reason: str, emit: Callable[[Event], None],
@@ -412,7 +417,7 @@ class Engine:
             return False
         rule = self.params.accept_rule(thr)
         extra: list[tuple[Rigid2D, float, int]] = []
-        if best.score >= thr and rule.ambiguity > 0:
+        if rule.ambiguity > 0 and (best.score >= thr or rule.decides_below(best.score)):
             extra += self._doubted(left, right, thr - rule.ambiguity, res.skipped)
         if not (best.merger or res.merger):
             res = replace(res, merger=self.merger.name)
@@ -420,7 +425,7 @@ class Engine:
                         evaluate=self._evaluator(left, right).evaluate, extra=extra,
                         cell=self._cell(left), rejected=rejected,
                         reference_area=self._reference_area(left, right))
-        if best.score < thr:
+        if best.score < thr and not verdict.accepted:
             self._keep_near_misses(left, right, res, thr, rule)
         return self._decide(left, right, best.transform, best.score, thr,
                             best.merger or res.merger or self.merger.name, "", emit, verdict)
@@ -484,6 +489,12 @@ class Engine:
                                  reason=verdict.refusal))
                 self._keep_alternatives(left, right, verdict)
                 return False
+        if verdict is not None and verdict.accepted and score < thr:
+            # Decisive under the threshold: the hypothesis keeps the rule's floor.
+            note = f"{note}; {verdict.note}" if note and verdict.note else (note or verdict.note)
+            thr = verdict.threshold
+        elif verdict is not None and score < thr and verdict.note:
+            note = f"{note}; {verdict.note}" if note else verdict.note
         if score <= 0.0:
             # EvaLIM is exactly 0 only when no candidate shared enough known cells:
             # that is no evidence against any transform, so nothing is rejected.

@@ -9,7 +9,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from ..local_merging.acceptance import DEFAULT_AMBIGUITY_RATIO, AcceptRule
+from ..local_merging.acceptance import DEFAULT_AMBIGUITY_RATIO, DEFAULT_DECISIVE_FLOOR, AcceptRule
 from ..local_merging.constraint import DEFAULT_MIN_CONSTRAINT
 from ..local_merging.evalim import (
     DEFAULT_D_MAX,
@@ -105,6 +105,7 @@ class EngineParams:
     margin_overlap: float = 0.0
     min_constraint: float = DEFAULT_MIN_CONSTRAINT
     ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO
+    decisive_floor: float = DEFAULT_DECISIVE_FLOOR
     slide_search: bool = True
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
@@ -145,6 +146,7 @@ class EngineParams:
                           margin_overlap=self.margin_overlap,
                           min_constraint=self.min_constraint,
                           ambiguity_ratio=self.ambiguity_ratio,
+                          decisive_floor=self.decisive_floor,
                           slide_search=self.slide_search,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 

@@ -23,6 +23,20 @@ and *probes* of the winner built by :mod:`remmerg.rivals` (half-turn about the
 overlap, shifts by the first map's repeat vectors), which a merger returning one
 consensus placement never scores.
 
+**Below the threshold, a decisive best is accepted.** The threshold is where a
+score alone is believed; it does not carry over to every robot's maps. A noisier
+sensor, another mapping pipeline or another resolution scores the true placement
+lower (the 8 m lidar robots of ``tools/bench merge --lidar`` put it at 0.87-0.95
+where the 3.5 m sensor's maps reach 0.97-0.99), while a wrong placement of the
+same maps scores lower still. So a best in [``decisive_floor``, threshold) is
+accepted when every guard above passes *and* its best distinct rival (the merger's
+other candidates, the second opinions, the probes) leaves at least
+``ambiguity_ratio`` times its disagreement unexplained: the evidence is the
+margin over the rivals, measured on the maps at hand, not the score's distance
+to a constant. A best without a rival to measure its margin against is not
+decisive. The hypothesis then keeps ``decisive_floor`` as its threshold
+(:attr:`Verdict.threshold`), and the engine re-judges it like any other as its maps grow.
+
 Both the engine (:mod:`remmerg.engine`) and ``remmerg pair`` apply this rule;
 ``AcceptRule.thesis()`` is the thesis's bare threshold.
 """
@@ -62,6 +76,12 @@ DISAGREEMENT_FLOOR = 0.005
 #: found by sliding must come closer than a rival found elsewhere, because the
 #: slide search looks for it on purpose along the one direction the walls leave free.
 SLIDE_DISAGREEMENT_FLOOR = 0.002
+#: ``AcceptRule.decisive_floor``: the least score a best under the threshold may
+#: have and still be accepted as decisive. On the tuning set's 8 m lidar fleets
+#: (dev maps, seeds 1-2) the true placements of overlapping pairs scored 0.87-0.99;
+#: the issue's real scans from another pipeline 0.86-0.94 at their true transform
+#: (and 0.66-0.72 a metre off). Under 0.85 a best is no merge whatever its rivals.
+DEFAULT_DECISIVE_FLOOR = 0.85
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,7 +106,10 @@ class AcceptRule:
     fixed margin alone, the rule before session 4); ``slide_search``: a
     placement below ``min_constraint`` is refused only when a slide along its
     shared walls (up to ``slide_metres``) rivals it (:func:`pinned`; False: the
-    ratio alone refuses, the rule before session 4).
+    ratio alone refuses, the rule before session 4); ``decisive_floor``: a best
+    scoring at least this but under ``threshold`` is accepted when it passes every
+    guard and its best distinct rival leaves at least ``ambiguity_ratio`` times its
+    disagreement (see the module doc; 0: never, the rule before session 6).
     """
 
     threshold: float = DEFAULT_THRESHOLD
@@ -104,25 +127,42 @@ class AcceptRule:
     ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO
     slide_search: bool = True
     slide_metres: float = 6.0
+    decisive_floor: float = DEFAULT_DECISIVE_FLOOR
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
         """The thesis's rule: the bare threshold, no guard."""
         return cls(threshold=threshold, ambiguity=0.0, accept_overlap=0.0, probe_rivals=False,
-                   rival_mergers=(), min_constraint=0.0, ambiguity_ratio=0.0)
+                   rival_mergers=(), min_constraint=0.0, ambiguity_ratio=0.0, decisive_floor=0.0)
 
     @property
     def guarded(self) -> bool:
         return self.ambiguity > 0 or self.accept_overlap > 0 or self.min_constraint > 0
+
+    def decides_below(self, score: float) -> bool:
+        """Whether a best of ``score`` under the threshold may still be accepted as
+        decisive (it then has to pass every guard and out-score its rivals)."""
+        return (0.0 < self.decisive_floor <= score < self.threshold and self.ambiguity > 0
+                and self.ambiguity_ratio > 0)
+
+    def decisive(self, score: float, rival: float | None) -> float | None:
+        """How many times the best's disagreement its best distinct rival leaves
+        (None without a rival), for a decision under the threshold."""
+        if rival is None:
+            return None
+        return (1.0 - rival) / max(1.0 - score, DISAGREEMENT_FLOOR)
 
 
 @dataclass(frozen=True, slots=True)
 class Verdict:
     """The rule applied to one best candidate.
 
-    ``accepted``: score >= threshold and no guard refused it; ``refusal``: why a
-    candidate at or above the threshold is not accepted ("" otherwise);
-    ``note``: the evidence (best rival's score, overlap share) for the log.
+    ``accepted``: score >= threshold and no guard refused it, or a decisive best
+    under it (``threshold`` is then the rule's ``decisive_floor``: the score the
+    hypothesis must keep); ``refusal``: why a candidate at or above the threshold
+    is not accepted ("" otherwise: a best under the threshold that is not decisive
+    is simply not reached); ``note``: the evidence (best rival's score, overlap
+    share) for the log.
     """
 
     accepted: bool
@@ -148,7 +188,7 @@ class Verdict:
         sep = f"; {self.note}" if self.note else ""
         if self.accepted:
             return f"score {self.score:.3f} >= {self.threshold:.3f}{sep}"
-        return f"best candidate {self.score:.3f} < threshold {self.threshold:.3f}"
+        return f"best candidate {self.score:.3f} < threshold {self.threshold:.3f}{sep}"
 
 
 #: Alternatives kept per ambiguous refusal (the best and its closest rivals).
@@ -270,8 +310,9 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
     best = result.best
     if best is None:
         return Verdict(False, None, rule.threshold)
-    if best.score < rule.threshold or not rule.guarded:
-        return Verdict(best.score >= rule.threshold, best.score, rule.threshold)
+    below = best.score < rule.threshold
+    if not rule.guarded or (below and not rule.decides_below(best.score)):
+        return Verdict(not below, best.score, rule.threshold)
     # Shares are of areas, not cell counts: the maps may differ in resolution, and
     # EvaLIM counts its overlap on the finer one.
     cell_area = min(a.resolution, b.resolution) ** 2
@@ -294,6 +335,14 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
         return made[0](t)
 
     pool = [(c.transform, c.score) for c in result.candidates[1:]]
+    frac = best.overlap_cells * cell_area / smaller
+    if below:
+        # Cheap first: a thin overlap, or a rival among the merger's own candidates
+        # (rivals only get closer with the second opinions and probes), ends it.
+        own = best_rival(pool, best.transform, dist=dist, angle=angle)
+        ratio = rule.decisive(best.score, own)
+        if frac < rule.accept_overlap or (ratio is not None and ratio < rule.ambiguity_ratio):
+            return Verdict(False, best.score, rule.threshold, own, frac)
     won = best.merger or result.merger
     opinions = [(c.transform, c.score, c.overlap_cells) for name in rule.rival_mergers
                 if rule.ambiguity > 0 and name != won
@@ -307,8 +356,22 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
             pool.append((probed[1], probed[0]))
             if rival is None or probed[0] > rival:
                 rival = probed[0]
-    frac = best.overlap_cells * cell_area / smaller
     note, refusal = guard(best.score, rival, frac, rule)
+    if below:
+        ratio = rule.decisive(best.score, rival)
+        if not refusal:
+            if ratio is None:
+                refusal = "no distinct rival to measure its margin against"
+            elif ratio < rule.ambiguity_ratio:
+                refusal = f"not decisive: it leaves {ratio:.1f}x < {rule.ambiguity_ratio:g}x"
+            else:
+                note, refusal = pinned(a, b, best.transform, rule, note, evaluate=ev,
+                                       score=best.score, cell=cell)
+        if refusal:
+            return Verdict(False, best.score, rule.threshold, rival, frac, "", refusal)
+        return Verdict(True, best.score, rule.decisive_floor, rival, frac, "",
+                       f"decisive under the threshold {rule.threshold:.3f}: {note}; the rival "
+                       f"leaves {ratio:.1f}x the best's disagreement")
     alternatives: tuple[tuple[Rigid2D, float], ...] = ()
     if refusal.startswith("ambiguous"):
         alternatives = distinct_alternatives(pool, best.transform, best.score,
