@@ -21,15 +21,14 @@ idempotent on the log-odds (to the file's quantisation).
 
 from __future__ import annotations
 
-import logging
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import MapFormatError
@@ -60,7 +59,13 @@ __all__ = [
     "write_pgm",
 ]
 
-log = logging.getLogger(__name__)
+
+def _log_info(msg: str, *args: object) -> None:
+    # logging is imported only here: reading a map is on every command's start-up path.
+    import logging
+
+    logging.getLogger(__name__).info(msg, *args)
+
 
 MODES = ("trinary", "scale", "raw")
 #: Probabilities are clamped to [_P_EPS, 1 - _P_EPS] before taking log-odds; small
@@ -125,6 +130,66 @@ def _negate(doc: dict[str, Any], path: Path) -> bool:
     raise MapFormatError(f"'negate' must be 0 or 1, got {v!r}", path)
 
 
+#: The flat form of a map_server YAML that :func:`_flat_yaml` reads itself: lines
+#: ``key: value`` at column 0, values plain scalars or flow lists of them, blank
+#: lines and whole-line comments. Only ASCII printable characters and spaces.
+_FLAT_KEY = re.compile(r"([A-Za-z_][A-Za-z0-9_]*):(?: +(.*?))? *")
+_FLAT_INT = re.compile(r"[-+]?(?:0|[1-9][0-9]*)")
+_FLAT_FLOAT = re.compile(r"[-+]?[0-9]+\.[0-9]*(?:[eE][-+][0-9]+)?")
+_FLAT_WORD = re.compile(r"[A-Za-z][A-Za-z0-9_./-]*")
+#: Plain words YAML 1.1 (PyYAML's safe loader) reads as booleans or null, not text.
+_YAML_WORDS = frozenset(
+    "yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF "
+    "null Null NULL".split())
+_NOT_SCALAR = object()
+
+
+def _flat_scalar(s: str) -> Any:
+    """A plain scalar as PyYAML's safe loader reads it, for the forms whose reading
+    is certain: decimal ints, floats with a '.', words that are not booleans or
+    null; ``_NOT_SCALAR`` for anything else."""
+    if _FLAT_INT.fullmatch(s):
+        return int(s)
+    if _FLAT_FLOAT.fullmatch(s):
+        return float(s)
+    if _FLAT_WORD.fullmatch(s) and s not in _YAML_WORDS:
+        return s
+    return _NOT_SCALAR
+
+
+def _flat_yaml(text: str) -> dict[str, Any] | None:
+    """The mapping of a map YAML in the flat form map_server files use (see
+    ``_FLAT_KEY``), exactly as ``yaml.safe_load`` gives it; None for any other
+    text (then PyYAML reads it, errors included). Saves loading PyYAML, ~10 ms of
+    every process that reads a map."""
+    doc: dict[str, Any] = {}
+    for line in text.split("\n"):
+        if not line.strip(" "):
+            continue
+        if line.lstrip(" ").startswith("#"):
+            if not line.isascii() or not line.isprintable():
+                return None
+            continue
+        m = _FLAT_KEY.fullmatch(line)
+        if m is None or m.group(1) in _YAML_WORDS or not m.group(2):
+            return None
+        key, value = m.group(1), m.group(2)
+        if value.startswith("["):
+            if not value.endswith("]"):
+                return None
+            inner = value[1:-1].strip(" ")
+            items = [_flat_scalar(v.strip(" ")) for v in inner.split(",")] if inner else []
+            if any(v is _NOT_SCALAR for v in items):
+                return None
+            doc[key] = items
+        else:
+            v = _flat_scalar(value)
+            if v is _NOT_SCALAR:
+                return None
+            doc[key] = v
+    return doc or None
+
+
 def _load_yaml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
@@ -132,11 +197,15 @@ def _load_yaml(path: Path) -> dict[str, Any]:
         raise MapFormatError("map YAML not found", path) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise MapFormatError(f"cannot read map YAML ({exc.__class__.__name__}: {exc})", path) from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        first = " ".join(str(exc).split())
-        raise MapFormatError(f"not valid YAML ({first})", path) from None
+    doc = _flat_yaml(text)
+    if doc is None:  # anything beyond the flat form: PyYAML itself
+        import yaml
+
+        try:
+            doc = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            first = " ".join(str(exc).split())
+            raise MapFormatError(f"not valid YAML ({first})", path) from None
     if not isinstance(doc, dict):
         raise MapFormatError(
             f"not a map YAML: expected a mapping with 'image' and 'resolution', got {type(doc).__name__}",
@@ -209,7 +278,7 @@ def _resolve_image(path: Path, doc: dict[str, Any], override: str | Path | None)
     for p in dict.fromkeys(tries):
         if p.is_file():
             if p != first:
-                log.info("%s: image %s not found, using %s", path, first, p)
+                _log_info("%s: image %s not found, using %s", path, first, p)
             return p
     tried = ", ".join(str(p) for p in dict.fromkeys(tries))
     raise MapFormatError(f"image '{name}' not found (tried {tried})", path)
@@ -292,6 +361,17 @@ def _decode(pix: NDArray[Any], maxval: int, meta: MapMeta) -> tuple[NDArray[np.f
     return _pin(lo64.astype(np.float32), states, occ_t, free_t), states
 
 
+def _decode_levels(pix: NDArray[Any], maxval: int, meta: MapMeta
+                   ) -> tuple[NDArray[np.float32], NDArray[np.int8]]:
+    """:func:`_decode` of a grey trinary image, through tables of its ``maxval + 1``
+    levels: every value there is a function of the pixel's level alone (divisions,
+    comparisons, constants), so looking the levels up gives the same arrays as
+    decoding every pixel, several times faster on a large map."""
+    levels = np.arange(maxval + 1, dtype=pix.dtype)[None, :]
+    lo, states = _decode(levels, maxval, meta)
+    return lo[0][pix], states[0][pix]
+
+
 def read_map(yaml_path: str | Path, *, image: str | Path | None = None,
              require_known: bool = False) -> OccupancyGrid:
     """Read a ROS map_server map (YAML + image) into an :class:`OccupancyGrid`.
@@ -321,10 +401,15 @@ def read_map(yaml_path: str | Path, *, image: str | Path | None = None,
     pix, maxval = read_image(meta.image, path)
     if pix.shape[0] == 0 or pix.shape[1] == 0:
         raise MapFormatError(f"image {meta.image} has no cells ({pix.shape[1]} x {pix.shape[0]})", path)
-    lo, states = _decode(pix, maxval, meta)
+    if pix.ndim == 2 and meta.mode == "trinary" and pix.dtype in (np.uint8, np.uint16):
+        # Bottom row first straight away: the tables' lookups are the grid's arrays.
+        lo, states = _decode_levels(pix[::-1], maxval, meta)
+    else:
+        lo, states = _decode(pix, maxval, meta)
+        lo, states = np.flipud(lo), np.flipud(states)
     if require_known and not (states != UNKNOWN).any():
         raise MapFormatError(f"map has no known (occupied or free) cell in {meta.image}", path)
-    return OccupancyGrid(np.flipud(lo), meta.resolution, meta.origin,
+    return OccupancyGrid(lo, meta.resolution, meta.origin,
                          occupied_thresh=meta.occupied_thresh, free_thresh=meta.free_thresh)
 
 
