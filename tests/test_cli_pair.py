@@ -142,3 +142,33 @@ def test_bad_options_exit_2(pair, capsys, args):
     _, _, pa, pb = pair
     assert cmd_pair.main([str(pa), str(pb), *args]) == 2
     assert "remmerg pair: error:" in capsys.readouterr().err
+
+
+#: Top-level packages a ``remmerg pair`` process never needs: the node's I/O
+#: (zenoh, msgpack, serial, bags), the experiments' progress bar, PyYAML and
+#: logging (map files are read without them), concurrent.futures.
+NOT_IMPORTED_BY_PAIR = ("zenoh", "msgpack", "serial", "rosbags", "tqdm", "yaml", "logging",
+                        "concurrent")
+#: ... nor these parts of remmerg: the node package, the engine, other commands.
+NOT_IMPORTED_BY_PAIR_REMMERG = ("remmerg.node", "remmerg.global_merging", "remmerg.robot_side",
+                                "remmerg.codec", "remmerg.tools.cmd_merge", "remmerg.tools.sim",
+                                "remmerg.tools.experiments", "remmerg.maps.render")
+
+
+def test_a_pair_process_imports_only_what_it_runs(pair):
+    import subprocess
+    import sys
+
+    _, _, pa, pb = pair
+    code = (
+        "import sys\n"
+        "from remmerg.tools.cli import main\n"
+        f"code = main(['pair', {str(pa)!r}, {str(pb)!r}, '--json', '-q'])\n"
+        "assert code == 0, code\n"
+        "print(' '.join(sorted(sys.modules)))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    mods = out.stdout.strip().splitlines()[-1].split()
+    assert "remmerg.local_merging.auto" in mods  # it did run the default merger
+    bad = [m for m in mods if m.split(".")[0] in NOT_IMPORTED_BY_PAIR
+           or any(m == p or m.startswith(p + ".") for p in NOT_IMPORTED_BY_PAIR_REMMERG)]
+    assert bad == []
