@@ -1,6 +1,6 @@
 """The map reader's fast paths give exactly what the general ones give.
 
-``_flat_yaml`` reads the flat YAML form map_server files use without PyYAML (and
+``flat_yaml`` (remmerg.maps.flat_yaml) reads the flat YAML form map_server files use without PyYAML (and
 must agree with ``yaml.safe_load`` wherever it answers); ``_decode_levels``
 decodes grey trinary images through per-level tables (and must give the very
 arrays ``_decode`` gives, pixel by pixel).
@@ -20,8 +20,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from remmerg.maps import mapio
+from remmerg.maps.flat_yaml import flat_yaml as _flat_yaml
 from remmerg.maps.grid import OccupancyGrid
-from remmerg.maps.mapio import MapMeta, _decode, _decode_levels, _flat_yaml, read_map, write_map
+from remmerg.maps.mapio import MapMeta, _decode, _decode_levels, read_map, write_map
 from remmerg.maps.transform import Rigid2D
 
 
