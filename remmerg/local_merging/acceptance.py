@@ -341,8 +341,14 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
         # (rivals only get closer with the second opinions and probes), ends it.
         own = best_rival(pool, best.transform, dist=dist, angle=angle)
         ratio = rule.decisive(best.score, own)
-        if frac < rule.accept_overlap or (ratio is not None and ratio < rule.ambiguity_ratio):
-            return Verdict(False, best.score, rule.threshold, own, frac)
+        if frac < rule.accept_overlap:
+            return Verdict(False, best.score, rule.threshold, own, frac, "",
+                           f"overlap {100 * frac:.0f}% of the smaller map < "
+                           f"{100 * rule.accept_overlap:.0f}%")
+        if ratio is not None and ratio < rule.ambiguity_ratio:
+            return Verdict(False, best.score, rule.threshold, own, frac, "",
+                           f"not decisive: its candidate at {own:.3f} leaves {ratio:.1f}x "
+                           f"< {rule.ambiguity_ratio:g}x")
     won = best.merger or result.merger
     opinions = [(c.transform, c.score, c.overlap_cells) for name in rule.rival_mergers
                 if rule.ambiguity > 0 and name != won
