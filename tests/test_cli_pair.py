@@ -78,7 +78,7 @@ def test_an_ambiguous_best_is_not_accepted_unless_the_guards_are_off(tmp_map, ca
     assert doc["accepted"] is True  # the thesis's bare threshold
 
 
-@pytest.mark.parametrize("flag", ["--ambiguity", "--accept-overlap"])
+@pytest.mark.parametrize("flag", ["--ambiguity", "--accept-overlap", "--decisive-floor"])
 def test_guard_flags_are_checked(pair, capsys, flag):
     _, _, pa, pb = pair
     assert cmd_pair.main([str(pa), str(pb), flag, "1.5"]) == 2
