@@ -121,6 +121,9 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         #: where the engine's local merges are computed (a RemoteProposer farms them
         #: out to workers); None keeps the engine's own
         self.proposer: Any = None
+        #: returns freed heap pages after iterations (remmerg.node.memory.Trimmer); the
+        #: process sets it, None in tests and tools that drive the service in-process
+        self.trimmer: Any = None
 
     # -- designation (the rules live in remmerg.node.designation) -----------------
     @property
@@ -481,7 +484,8 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 "dropped": list(self.dropped),
                 "handovers": self.handovers, "absorbed": sorted(self.absorbed),
                 "heal_seconds": round(self.heal_seconds, 4),
-                **({"work": self.proposer.stats()} if hasattr(self.proposer, "stats") else {})}
+                **({"work": self.proposer.stats()} if hasattr(self.proposer, "stats") else {}),
+                **({"memory": self.trimmer.stats()} if hasattr(self.trimmer, "stats") else {})}
 
 
 

@@ -55,6 +55,7 @@ from remmerg.codec.keys import alive_key, map_key, state_key, tree_key
 
 from .common import NodeUsageError, chunk_arg, run_cli, setup_logging, stop_on_signals
 from .designation import discover, settle
+from .memory import Trimmer
 from .merge_service import MergeService
 from .persist import atomic_write, load_merger_state
 from .session import (
@@ -91,6 +92,8 @@ class MergeServiceConfig:
     #: farm local merges out to ``remmerg worker`` processes when any is alive
     workers: bool = True
     work_timeout: float = 5.0
+    #: seconds between ``malloc_trim`` calls after iterations (0: never; node/memory.py)
+    malloc_trim: float = 1.0
 
 
 def _declare(session: Any, node: MergeService, box: Mailbox, cfg: MergeServiceConfig) -> list[Any]:
@@ -146,6 +149,7 @@ def run(cfg: MergeServiceConfig, *, stop: threading.Event | None = None) -> int:
         if cfg.partial_trees:
             node.publish = pub.put
         node.poll = lambda: _drain(session, node, box)
+        node.trimmer = Trimmer(cfg.malloc_trim)
         if cfg.workers:
             from .work_client import RemoteProposer
 
@@ -207,7 +211,10 @@ def _loop(session: Any, node: MergeService, box: Mailbox, pub: Any, cfg: MergeSe
             session.get(state_key(node.fleet, other), handler=box.on_reply, timeout=5.0)
         if node.should_activate(now, standby=cfg.standby, quiet=3 * cfg.discover):
             node.activate()
+        iterations = node.iterations
         tree = node.step(time.monotonic())
+        if node.iterations != iterations:
+            node.trimmer.maybe()  # the iteration's freed arrays: pages back to the system
         if tree is not None:
             pub.put(tree)
             log.debug("published tree version %d (%d bytes)", node.version, len(tree))
@@ -257,6 +264,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--work-timeout", type=float, default=5.0,
                    help="seconds a worker may take for a request beyond its queue share "
                         "before the merger computes it itself (default 5)")
+    p.add_argument("--malloc-trim", type=float, default=os.environ.get("REMMERG_MALLOC_TRIM", "1"),
+                   metavar="S",
+                   help="return freed heap pages to the system (glibc malloc_trim) after an "
+                        "iteration, at most every S seconds; 0: never (default 1; env "
+                        "REMMERG_MALLOC_TRIM)")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     p.add_argument("--log-level", default="INFO")
     add_zenoh_args(p)
@@ -300,11 +312,14 @@ def config_from_args(a: argparse.Namespace) -> MergeServiceConfig:
         raise NodeUsageError(f"--work-timeout must be a positive number of seconds, got {a.work_timeout}")
     if not a.map_wait >= 0:
         raise NodeUsageError(f"--map-wait must be a number of seconds >= 0, got {a.map_wait}")
+    if not a.malloc_trim >= 0:
+        raise NodeUsageError(f"--malloc-trim must be a number of seconds >= 0, got {a.malloc_trim}")
     return MergeServiceConfig(zenoh=zenoh_options(a, hub=True), merger_id=chunk_arg(a.merger_id, "merger id"),
                         state=a.state, t_max=a.t_max, params=params, standby=a.standby,
                         discover=a.discover, idle=a.idle, status=a.status, duration=a.duration,
                         partial_trees=a.partial_trees == "on", map_wait=a.map_wait,
-                        workers=a.workers == "on", work_timeout=a.work_timeout)
+                        workers=a.workers == "on", work_timeout=a.work_timeout,
+                        malloc_trim=a.malloc_trim)
 
 
 def main(argv: list[str] | None = None) -> int:
