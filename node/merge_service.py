@@ -484,9 +484,21 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 "dropped": list(self.dropped),
                 "handovers": self.handovers, "absorbed": sorted(self.absorbed),
                 "heal_seconds": round(self.heal_seconds, 4),
+                "held_mib": self.held_mib(),
                 **({"work": self.proposer.stats()} if hasattr(self.proposer, "stats") else {}),
                 **({"memory": self.trimmer.stats()} if hasattr(self.trimmer, "stats") else {})}
 
+
+
+    def held_mib(self) -> dict[str, float]:
+        """MiB of map cells held: the engine's local maps and renders (``Engine.held_bytes``),
+        plus the newer decoded maps and the payloads the node keeps beside them."""
+        held = dict(self.engine.held_bytes()) if hasattr(self.engine, "held_bytes") else {}
+        engine_grids = {id(g) for g in self.engine.grids.values()}
+        held["newer_maps"] = sum(m.grid.logodds.nbytes for m in self.maps.values()
+                                 if id(m.grid) not in engine_grids)
+        held["payloads"] = sum(len(b) for b in self.raw_maps.values())
+        return {k: round(v / 2**20, 2) for k, v in held.items()}
 
 
 def _accepts(fn: Callable[..., Any], name: str) -> bool:

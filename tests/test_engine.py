@@ -470,3 +470,45 @@ def test_should_stop_ends_an_iteration_between_attempts():
     first = eng.iterate(should_stop=stop)
     assert sum(e.kind == "propose" for e in first) == 1
     assert sum(e.kind == "propose" for e in eng.iterate()) >= 1
+
+
+def test_memory_is_flat_when_map_versions_change_but_not_their_size():
+    """A merger runs for hours on maps that change every second: with the maps'
+    sizes fixed, what the engine holds (maps, one render per live hypothesis, the
+    bounded log) must not grow with the iterations (docs/bench/workers.md)."""
+    import tracemalloc
+
+    engine = staged_engine(log_size=8, **THESIS_RULE)
+    final = STAGES[-1]
+    # two versions of each final map that differ in a few cells, alternated
+    grids = [{n: crop(n, c0, c1) for n, (c0, c1) in final.items()} for _ in range(2)]
+    for g in grids[1].values():
+        g.logodds[0, 0] = -g.logodds[0, 0] if g.logodds[0, 0] else 1.0
+    version = 0
+
+    def one_round() -> None:
+        nonlocal version
+        version += 1
+        for n, g in grids[version % 2].items():
+            engine.update_map(n, g, version)
+        engine.iterate()
+
+    for _ in range(6):  # the tree forms
+        one_round()
+    assert len(engine.tree.hypotheses) == 2
+    held = engine.held_bytes()
+    assert held["maps"] == sum(g.logodds.nbytes for g in grids[0].values())
+    assert held["renders"] > 0 and len(engine._renders) <= len(engine.tree.hypotheses)
+    tracemalloc.start()
+    try:
+        for _ in range(4):
+            one_round()
+        base = tracemalloc.get_traced_memory()[0]
+        for _ in range(40):
+            one_round()
+        grown = tracemalloc.get_traced_memory()[0] - base
+    finally:
+        tracemalloc.stop()
+    assert engine.held_bytes() == held  # same maps, same renders
+    assert len(engine.tree.hypotheses) == 2 and version == 50
+    assert grown < 16_384, f"{grown} bytes more after 40 iterations"

@@ -195,6 +195,9 @@ class Sampler:
         for group, pids in _groups(self.launcher).items():
             row[f"{group}_mb"] = [round(_rss_mb(pid), 1) for pid in pids]
             row[f"{group}_cpu"] = round(sum(_proc_cpu(pid) for pid in pids), 2)
+        held = _status_field(self.launcher.workdir, "held_mib")
+        if held:
+            row["merger_held_mib"] = held
         if self.probe is not None and self.probe.last_tree is not None:
             t = self.probe.last_tree
             row.update(largest=t.largest, rejected=len(t.rejected), history=len(t.history))
@@ -398,6 +401,14 @@ def _work_used(work: Path) -> dict[str, int]:
     except (OSError, ValueError):
         return {}
     return {k: v for k, v in w.items() if isinstance(v, int) and v}
+
+
+def _status_field(work: Path, field: str) -> Any:
+    """A field of the merger's status file (None when unreadable)."""
+    try:
+        return json.loads((work / "status" / "merger.json").read_text()).get(field)
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def _iterations(work: Path, field: str = "iterations") -> int:
