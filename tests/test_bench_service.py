@@ -41,3 +41,14 @@ def test_the_scale_table_has_a_row_per_run():
     assert len(lines) == 4 and all(line.count("|") == lines[0].count("|") for line in lines)
     assert "| 4 | replay | 0 | 60 | 5 |" in lines[2] and "100 -> 110 (+100.0)" in lines[2]
     assert "1.0-2.0 |" in lines[2] and "| 1.50 | 0.10 |" in lines[3]
+
+
+def test_bench_memory_plans() -> None:
+    from remmerg.tools.benchmarks.memory import DEFAULT_PLAN, parse_plan
+
+    assert parse_plan("300:3,898/899:4") == [300, 300, 300, 898, 899, 898, 899]
+    assert parse_plan("5") == [5]
+    plan = parse_plan(DEFAULT_PLAN)
+    assert plan[:12] == [320] * 12 and plan[-2:] == [620, 620] and len(plan) == 12 + 2 * 15
+    with pytest.raises(ValueError):
+        parse_plan("3:-1")
