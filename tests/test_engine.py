@@ -476,6 +476,7 @@ def test_memory_is_flat_when_map_versions_change_but_not_their_size():
     """A merger runs for hours on maps that change every second: with the maps'
     sizes fixed, what the engine holds (maps, one render per live hypothesis, the
     bounded log) must not grow with the iterations (docs/bench/workers.md)."""
+    import gc
     import tracemalloc
 
     engine = staged_engine(log_size=8, **THESIS_RULE)
@@ -499,16 +500,25 @@ def test_memory_is_flat_when_map_versions_change_but_not_their_size():
     held = engine.held_bytes()
     assert held["maps"] == sum(g.logodds.nbytes for g in grids[0].values())
     assert held["renders"] > 0 and len(engine._renders) <= len(engine.tree.hypotheses)
+    import os
+
+    mine = [tracemalloc.Filter(True, os.path.join("*", "remmerg", "*"))]
     tracemalloc.start()
     try:
-        for _ in range(4):
-            one_round()
-        base = tracemalloc.get_traced_memory()[0]
-        for _ in range(40):
-            one_round()
-        grown = tracemalloc.get_traced_memory()[0] - base
+        traced = []
+        for _ in range(3):  # warm-up (first-use caches), then two windows of 20
+            for _ in range(10 if not traced else 20):
+                one_round()
+            gc.collect()  # garbage cycles waiting for the collector are not kept memory
+            snap = tracemalloc.take_snapshot().filter_traces(mine)
+            traced.append(sum(t.size for t in snap.traces))
     finally:
         tracemalloc.stop()
     assert engine.held_bytes() == held  # same maps, same renders
-    assert len(engine.tree.hypotheses) == 2 and version == 50
-    assert grown < 16_384, f"{grown} bytes more after 40 iterations"
+    assert len(engine.tree.hypotheses) == 2 and version == 56
+    # what the package's code allocated and still holds; anything kept per
+    # iteration (an event list: ~30 KB per window) grows both windows alike,
+    # what only warms up does not grow the second one (numpy's own small caches
+    # are not the package's and are left out)
+    grown = traced[2] - traced[1]
+    assert grown < 2048, f"{grown} bytes more over 20 iterations ({traced})"
