@@ -72,15 +72,15 @@ def rss_mib() -> float | None:
 class Trimmer:
     """``malloc_trim`` at most every ``interval`` seconds (0 or less: never).
 
-    ``trims`` counts the calls made, ``seconds`` their total wall time (both in the
-    merger's status file).
+    ``trims`` counts the calls made, ``seconds`` and ``cpu_seconds`` their total wall
+    and CPU time (all in the merger's status file).
     """
 
     def __init__(self, interval: float = 1.0, *, clock: Any = time.monotonic) -> None:
         self.interval = float(interval)
         self.enabled = self.interval > 0 and _libc_trim() is not None
         self.trims = 0
-        self.seconds = 0.0
+        self.seconds = self.cpu_seconds = 0.0
         self._clock = clock
         self._last = float("-inf")
 
@@ -91,9 +91,10 @@ class Trimmer:
         now = self._clock()
         if now - self._last < self.interval:
             return False
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         malloc_trim()
         self.seconds += time.perf_counter() - t0
+        self.cpu_seconds += time.thread_time() - c0
         self.trims += 1
         self._last = now
         return True
@@ -102,5 +103,5 @@ class Trimmer:
         """Counters for a status file."""
         rss = rss_mib()
         return {"malloc_trim": self.enabled, "interval": self.interval, "trims": self.trims,
-                "seconds": round(self.seconds, 4),
+                "seconds": round(self.seconds, 4), "cpu_seconds": round(self.cpu_seconds, 4),
                 "rss_mib": None if rss is None else round(rss, 1)}

@@ -34,7 +34,7 @@ def test_trimmer_trims_at_most_once_per_interval() -> None:
     assert t.maybe() is False
     now[0] += 0.5
     assert t.maybe() is True
-    assert t.trims == 2 and t.seconds >= 0.0
+    assert t.trims == 2 and t.seconds >= 0.0 and t.cpu_seconds >= 0.0
     s = t.stats()
     assert s["trims"] == 2 and s["malloc_trim"] is True and s["rss_mib"] > 0
 
