@@ -1,19 +1,22 @@
-"""Giving freed heap memory back to the system: ``malloc_trim`` between iterations.
+"""Giving freed heap memory back to the system: ``malloc_trim`` once the merger is idle.
 
 A merger iteration allocates and frees arrays of many sizes: every hypothesis whose
-maps changed is rendered again (the renders together weigh ~2.4x the local maps at
+maps changed is rendered again (the renders together weigh ~2.2x the local maps at
 64 robots), and each re-evaluation builds EvaLIM canvases of its pair's size. glibc
-raises its mmap threshold the first time such an array is freed (dynamic threshold,
-up to 32 MiB), so from then on these arrays live in the heap, and the holes they
-leave stay resident: free for malloc, but counted in the process's RSS. Measured on
-the 64-robot replay fleet (docs/bench/workers.md), that free-but-resident memory
-was 25-30 MiB of a 205 MiB merger; ``malloc_trim(0)`` releases the pages of every
-free chunk of every arena (``MADV_DONTNEED``) and takes a few milliseconds.
+raises its mmap threshold the first time such an array is freed (dynamic
+threshold, up to 32 MiB), so these arrays live in the heap, and when an iteration
+ends the memory it freed stays resident: free for malloc, counted in the RSS.
 
-:class:`Trimmer` calls it at most once per ``interval`` seconds, from the node's
-main loop after an iteration. Nothing else changes: the allocator hands out the
-same addresses it would have, only their pages are returned until touched again.
-On a C library without ``malloc_trim`` (musl, macOS) it does nothing.
+Measured on the 64-robot replay fleet (docs/bench/workers.md, "Merger memory"),
+that is the iteration's own working set, not lost memory: ``malloc_trim(0)``
+after every iteration cut the RSS by 20-30 MiB (of ~200) but the next iteration
+touched the same pages again (+4,900 page faults, ~19 MiB, per iteration) and the
+merger's CPU time grew by ~14 %. So trimming is not done while the merger is busy:
+:class:`Trimmer` trims once the merger has not iterated for ``idle`` seconds (a
+fleet whose maps stopped changing, a quiet period), once per such pause. Nothing
+else changes: the allocator hands out the same addresses it would have, only the
+pages of its free chunks are returned until touched again. On a C library without
+``malloc_trim`` (musl, macOS) it does nothing.
 """
 
 from __future__ import annotations
@@ -70,38 +73,46 @@ def rss_mib() -> float | None:
 
 
 class Trimmer:
-    """``malloc_trim`` at most every ``interval`` seconds (0 or less: never).
+    """``malloc_trim`` once per pause: after ``idle`` seconds without an iteration
+    (0 or less: never).
 
-    ``trims`` counts the calls made, ``seconds`` and ``cpu_seconds`` their total wall
-    and CPU time (all in the merger's status file).
+    The node calls :meth:`busy` after every iteration and :meth:`maybe` on every
+    pass of its loop. ``trims`` counts the calls made, ``seconds`` and
+    ``cpu_seconds`` their total wall and CPU time (all in the merger's status file).
     """
 
-    def __init__(self, interval: float = 1.0, *, clock: Any = time.monotonic) -> None:
-        self.interval = float(interval)
-        self.enabled = self.interval > 0 and _libc_trim() is not None
+    def __init__(self, idle: float = 2.0, *, clock: Any = time.monotonic) -> None:
+        self.idle = float(idle)
+        self.enabled = self.idle > 0 and _libc_trim() is not None
         self.trims = 0
         self.seconds = self.cpu_seconds = 0.0
         self._clock = clock
-        self._last = float("-inf")
+        self._since: float | None = None  # when the last iteration ended, untrimmed since
+
+    def busy(self) -> None:
+        """An iteration just ended (its freed memory is for the next one, if it comes soon)."""
+        self._since = self._clock()
 
     def maybe(self) -> bool:
-        """Trim if enabled and ``interval`` has passed since the last trim; True if it did."""
-        if not self.enabled:
+        """Trim if enabled, an iteration ran since the last trim and none for ``idle``
+        seconds; True if it did."""
+        if not self.enabled or self._since is None or self._clock() - self._since < self.idle:
             return False
-        now = self._clock()
-        if now - self._last < self.interval:
-            return False
+        self.trim()
+        return True
+
+    def trim(self) -> None:
+        """Trim now (counted)."""
+        self._since = None
         t0, c0 = time.perf_counter(), time.thread_time()
         malloc_trim()
         self.seconds += time.perf_counter() - t0
         self.cpu_seconds += time.thread_time() - c0
         self.trims += 1
-        self._last = now
-        return True
 
     def stats(self) -> dict[str, Any]:
         """Counters for a status file."""
         rss = rss_mib()
-        return {"malloc_trim": self.enabled, "interval": self.interval, "trims": self.trims,
+        return {"malloc_trim": self.enabled, "idle": self.idle, "trims": self.trims,
                 "seconds": round(self.seconds, 4), "cpu_seconds": round(self.cpu_seconds, 4),
                 "rss_mib": None if rss is None else round(rss, 1)}

@@ -121,7 +121,7 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         #: where the engine's local merges are computed (a RemoteProposer farms them
         #: out to workers); None keeps the engine's own
         self.proposer: Any = None
-        #: returns freed heap pages after iterations (remmerg.node.memory.Trimmer); the
+        #: returns freed heap pages once the merger is idle (remmerg.node.memory.Trimmer); the
         #: process sets it, None in tests and tools that drive the service in-process
         self.trimmer: Any = None
 

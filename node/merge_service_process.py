@@ -92,8 +92,8 @@ class MergeServiceConfig:
     #: farm local merges out to ``remmerg worker`` processes when any is alive
     workers: bool = True
     work_timeout: float = 5.0
-    #: seconds between ``malloc_trim`` calls after iterations (0: never; node/memory.py)
-    malloc_trim: float = 1.0
+    #: ``malloc_trim`` after this many seconds without an iteration (0: never; node/memory.py)
+    malloc_trim: float = 2.0
 
 
 def _declare(session: Any, node: MergeService, box: Mailbox, cfg: MergeServiceConfig) -> list[Any]:
@@ -214,7 +214,9 @@ def _loop(session: Any, node: MergeService, box: Mailbox, pub: Any, cfg: MergeSe
         iterations = node.iterations
         tree = node.step(time.monotonic())
         if node.iterations != iterations:
-            node.trimmer.maybe()  # the iteration's freed arrays: pages back to the system
+            node.trimmer.busy()
+        else:
+            node.trimmer.maybe()  # idle: the last iteration's freed pages back to the system
         if tree is not None:
             pub.put(tree)
             log.debug("published tree version %d (%d bytes)", node.version, len(tree))
@@ -264,11 +266,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--work-timeout", type=float, default=5.0,
                    help="seconds a worker may take for a request beyond its queue share "
                         "before the merger computes it itself (default 5)")
-    p.add_argument("--malloc-trim", type=float, default=os.environ.get("REMMERG_MALLOC_TRIM", "1"),
+    p.add_argument("--malloc-trim", type=float, default=os.environ.get("REMMERG_MALLOC_TRIM", "2"),
                    metavar="S",
-                   help="return freed heap pages to the system (glibc malloc_trim) after an "
-                        "iteration, at most every S seconds; 0: never (default 1; env "
-                        "REMMERG_MALLOC_TRIM)")
+                   help="return freed heap pages to the system (glibc malloc_trim) once no "
+                        "iteration ran for S seconds, once per pause; 0: never (default 2; "
+                        "env REMMERG_MALLOC_TRIM)")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     p.add_argument("--log-level", default="INFO")
     add_zenoh_args(p)

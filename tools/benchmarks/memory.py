@@ -30,6 +30,7 @@ import gc
 import hashlib
 import json
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -115,6 +116,7 @@ def run(fleet: Path, robots: int, plan: list[int], *, every: int = 5, trace: int
     rows: list[dict[str, Any]] = []
     first: Any = None
     cpu0 = time.process_time()
+    trim_cpu = 0.0
     for i, k in enumerate(plan, 1):
         fed = 0
         for name in names:
@@ -130,12 +132,16 @@ def run(fleet: Path, robots: int, plan: list[int], *, every: int = 5, trace: int
         node._dirty = True  # iterate even on unchanged maps, as the idle timer does
         node.step(time.monotonic())
         if trim:
+            c0 = time.thread_time()
             malloc_trim()
+            trim_cpu += time.thread_time() - c0
         if i % every and i != len(plan):
             continue
         e = node.engine
         row: dict[str, Any] = {"iteration": i, "stage": k, "maps_fed": fed,
                                "cpu_s": round(time.process_time() - cpu0, 1),
+                               "trim_cpu_s": round(trim_cpu, 2),
+                               "page_faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt,
                                "rss": round(_rss(), 1),
                                **{key: round(v, 1) for key, v in _mallinfo().items()},
                                "held": node.held_mib(), "hypotheses": len(e.tree.hypotheses),
