@@ -9,9 +9,9 @@ ends the memory it freed stays resident: free for malloc, counted in the RSS.
 
 Measured on the 64-robot replay fleet (docs/bench/workers.md, "Merger memory"),
 that is the iteration's own working set, not lost memory: ``malloc_trim(0)``
-after every iteration cut the RSS by 20-30 MiB (of ~200) but the next iteration
-touched the same pages again (+4,900 page faults, ~19 MiB, per iteration) and the
-merger's CPU time grew by ~14 %. So trimming is not done while the merger is busy:
+after every iteration cut the RSS by 11-33 MiB (of ~200) but the next iteration
+touched the same pages again (+5,500 page faults, ~21 MiB, per iteration) and the
+merger's CPU time grew by ~10 %. So trimming is not done while the merger is busy:
 :class:`Trimmer` trims once the merger has not iterated for ``idle`` seconds (a
 fleet whose maps stopped changing, a quiet period), once per such pause. Nothing
 else changes: the allocator hands out the same addresses it would have, only the

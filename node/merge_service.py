@@ -468,6 +468,16 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                     self.epoch, self.version)
         return self.latest
 
+    def held_mib(self) -> dict[str, float]:
+        """MiB of map cells held: the engine's local maps and renders (``Engine.held_bytes``),
+        plus the newer decoded maps and the payloads the node keeps beside them."""
+        held = dict(self.engine.held_bytes()) if hasattr(self.engine, "held_bytes") else {}
+        engine_grids = {id(g) for g in self.engine.grids.values()}
+        held["newer_maps"] = sum(m.grid.logodds.nbytes for m in self.maps.values()
+                                 if id(m.grid) not in engine_grids)
+        held["payloads"] = sum(len(b) for b in self.raw_maps.values())
+        return {k: round(v / 2**20, 2) for k, v in held.items()}
+
     def status(self) -> dict[str, Any]:
         """What the node reports in its status file."""
         e = self.engine
@@ -488,17 +498,6 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 **({"work": self.proposer.stats()} if hasattr(self.proposer, "stats") else {}),
                 **({"memory": self.trimmer.stats()} if hasattr(self.trimmer, "stats") else {})}
 
-
-
-    def held_mib(self) -> dict[str, float]:
-        """MiB of map cells held: the engine's local maps and renders (``Engine.held_bytes``),
-        plus the newer decoded maps and the payloads the node keeps beside them."""
-        held = dict(self.engine.held_bytes()) if hasattr(self.engine, "held_bytes") else {}
-        engine_grids = {id(g) for g in self.engine.grids.values()}
-        held["newer_maps"] = sum(m.grid.logodds.nbytes for m in self.maps.values()
-                                 if id(m.grid) not in engine_grids)
-        held["payloads"] = sum(len(b) for b in self.raw_maps.values())
-        return {k: round(v / 2**20, 2) for k, v in held.items()}
 
 
 def _accepts(fn: Callable[..., Any], name: str) -> bool:

@@ -136,3 +136,22 @@ def test_state_file_reserves_versions_in_blocks_and_checks_the_fleet(tmp_path):
     memory = MergerStateFile(None, "f", "m1")
     memory.save(b"x", 1, 1)
     assert memory.good == b"x" and memory.load() is None
+
+
+def test_the_status_reports_the_map_cells_held(maps):
+    standby = MergeService("f", "m2")  # not active: it keeps the maps, its engine has none
+    for i, p in enumerate(maps):
+        standby.on_map(f"remmerg/f/map/r{i}", _map(p, f"r{i}", 1))
+    cells = sum(msg.grid.logodds.nbytes for msg in standby.maps.values()) / 2**20
+    held = standby.status()["held_mib"]
+    assert held["maps"] == 0 and held["renders"] == 0
+    assert held["newer_maps"] == pytest.approx(cells, abs=0.01) and cells > 0.1
+    assert held["payloads"] == pytest.approx(
+        sum(map(len, standby.raw_maps.values())) / 2**20, abs=0.01)
+    m = _node(maps)
+    m.on_map("remmerg/f/map/r2", _map(maps[2], "r2", 1))
+    m.step(0.0)
+    held = m.status()["held_mib"]
+    assert held["maps"] == pytest.approx(cells, abs=0.01) and held["newer_maps"] == 0
+    renders = sum(g.logodds.nbytes for _, g in m.engine._renders.values()) / 2**20
+    assert held["renders"] == pytest.approx(renders, abs=0.01)
