@@ -8,7 +8,8 @@ item of the plan every robot's stage K is encoded as its robot node would
 iteration runs. Nothing depends on the clock or on other processes, so two runs of
 one plan do the same work, and a ten-minute fleet costs its iterations' CPU only.
 
-A plan item is ``K:R`` (stage K, R iterations) or ``A/B:R`` (stages A and B in
+A plan item is ``K:R`` (stage K, the K-th ``stage_*.yaml`` of each robot in name
+order, R iterations) or ``A/B:R`` (stages A and B in
 turn, R iterations: maps that change every iteration but keep their size). Every
 ``--every`` iterations it prints the process's RSS, glibc's heap in use and free
 (``mallinfo2``: free-but-resident memory is fragmentation), the cells the service
@@ -100,6 +101,7 @@ def run(fleet: Path, robots: int, plan: list[int], *, every: int = 5, trace: int
 
     names = sorted(d.name for d in fleet.iterdir() if d.is_dir() and d.name.startswith("robot"))
     names = names[:robots]
+    stages = {n: sorted((fleet / n).glob("stage_*.yaml")) for n in names}  # K: the K-th file
     if trace:
         tracemalloc.start(trace)
     work = Path(tempfile.mkdtemp(prefix="remmerg-bench-memory-"))
@@ -120,7 +122,7 @@ def run(fleet: Path, robots: int, plan: list[int], *, every: int = 5, trace: int
     for i, k in enumerate(plan, 1):
         fed = 0
         for name in names:
-            grid = read_map(fleet / name / f"stage_{k:03d}.yaml")
+            grid = read_map(stages[name][k])
             d = hashlib.blake2b(grid.logodds.tobytes(), digest_size=16).digest()
             if digest.get(name) == d:
                 continue
