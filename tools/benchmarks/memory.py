@@ -32,6 +32,7 @@ import hashlib
 import json
 import os
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -169,6 +170,7 @@ def run(fleet: Path, robots: int, plan: list[int], *, every: int = 5, trace: int
         tracemalloc.stop()
     for r in rows:
         r.pop("_snap", None)
+    shutil.rmtree(work, ignore_errors=True)  # the state file of the run
     return rows
 
 
