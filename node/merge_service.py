@@ -121,6 +121,9 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
         #: where the engine's local merges are computed (a RemoteProposer farms them
         #: out to workers); None keeps the engine's own
         self.proposer: Any = None
+        #: returns freed heap pages once the merger is idle (remmerg.node.memory.Trimmer); the
+        #: process sets it, None in tests and tools that drive the service in-process
+        self.trimmer: Any = None
 
     # -- designation (the rules live in remmerg.node.designation) -----------------
     @property
@@ -465,6 +468,16 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                     self.epoch, self.version)
         return self.latest
 
+    def held_mib(self) -> dict[str, float]:
+        """MiB of map cells held: the engine's local maps and renders (``Engine.held_bytes``),
+        plus the newer decoded maps and the payloads the node keeps beside them."""
+        held = dict(self.engine.held_bytes()) if hasattr(self.engine, "held_bytes") else {}
+        engine_grids = {id(g) for g in self.engine.grids.values()}
+        held["newer_maps"] = sum(m.grid.logodds.nbytes for m in self.maps.values()
+                                 if id(m.grid) not in engine_grids)
+        held["payloads"] = sum(len(b) for b in self.raw_maps.values())
+        return {k: round(v / 2**20, 2) for k, v in held.items()}
+
     def status(self) -> dict[str, Any]:
         """What the node reports in its status file."""
         e = self.engine
@@ -481,7 +494,9 @@ runs on a pair of maps (:mod:`remmerg.local_merging`, ``--merger NAME``).
                 "dropped": list(self.dropped),
                 "handovers": self.handovers, "absorbed": sorted(self.absorbed),
                 "heal_seconds": round(self.heal_seconds, 4),
-                **({"work": self.proposer.stats()} if hasattr(self.proposer, "stats") else {})}
+                "held_mib": self.held_mib(),
+                **({"work": self.proposer.stats()} if hasattr(self.proposer, "stats") else {}),
+                **({"memory": self.trimmer.stats()} if hasattr(self.trimmer, "stats") else {})}
 
 
 

@@ -470,3 +470,55 @@ def test_should_stop_ends_an_iteration_between_attempts():
     first = eng.iterate(should_stop=stop)
     assert sum(e.kind == "propose" for e in first) == 1
     assert sum(e.kind == "propose" for e in eng.iterate()) >= 1
+
+
+def test_memory_is_flat_when_map_versions_change_but_not_their_size():
+    """A merger runs for hours on maps that change every second: with the maps'
+    sizes fixed, what the engine holds (maps, one render per live hypothesis, the
+    bounded log) must not grow with the iterations (docs/bench/workers.md)."""
+    import gc
+    import tracemalloc
+
+    engine = staged_engine(log_size=8, **THESIS_RULE)
+    final = STAGES[-1]
+    # two versions of each final map that differ in a few cells, alternated
+    grids = [{n: crop(n, c0, c1) for n, (c0, c1) in final.items()} for _ in range(2)]
+    for g in grids[1].values():
+        g.logodds[0, 0] = -g.logodds[0, 0] if g.logodds[0, 0] else 1.0
+    version = 0
+
+    def one_round() -> None:
+        nonlocal version
+        version += 1
+        for n, g in grids[version % 2].items():
+            engine.update_map(n, g, version)
+        engine.iterate()
+
+    for _ in range(6):  # the tree forms
+        one_round()
+    assert len(engine.tree.hypotheses) == 2
+    held = engine.held_bytes()
+    assert held["maps"] == sum(g.logodds.nbytes for g in grids[0].values())
+    assert held["renders"] > 0 and len(engine._renders) <= len(engine.tree.hypotheses)
+    import os
+
+    mine = [tracemalloc.Filter(True, os.path.join("*", "remmerg", "*"))]
+    tracemalloc.start()
+    try:
+        traced = []
+        for _ in range(3):  # warm-up (first-use caches), then two windows of 20
+            for _ in range(10 if not traced else 20):
+                one_round()
+            gc.collect()  # garbage cycles waiting for the collector are not kept memory
+            snap = tracemalloc.take_snapshot().filter_traces(mine)
+            traced.append(sum(t.size for t in snap.traces))
+    finally:
+        tracemalloc.stop()
+    assert engine.held_bytes() == held  # same maps, same renders
+    assert len(engine.tree.hypotheses) == 2 and version == 56
+    # what the package's code allocated and still holds; anything kept per
+    # iteration (an event list: ~30 KB per window) grows both windows alike,
+    # what only warms up does not grow the second one (numpy's own small caches
+    # are not the package's and are left out)
+    grown = traced[2] - traced[1]
+    assert grown < 2048, f"{grown} bytes more over 20 iterations ({traced})"
