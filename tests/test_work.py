@@ -146,3 +146,44 @@ def test_an_iteration_told_to_stop_plans_nothing_for_the_workers(pair):
     assert rec.log == []
     eng.iterate(None)
     assert rec.log and rec.log[0][0] == "plan"
+
+
+def test_the_re_checks_due_are_planned_for_the_workers_and_change_nothing():
+    """A hypothesis whose maps grew is judged again (a fresh proposal and a second
+    opinion): with workers, those local merges are planned before the
+    re-evaluation, exactly as they are then asked for, and the tree is the one an
+    engine without workers builds."""
+    s = generate_rooms(7, rows=2, cols=3, resolution=0.1, boxes=4).states()
+    w = s.shape[1]
+
+    def maps(part: float) -> dict[str, OccupancyGrid]:
+        return {"m0": OccupancyGrid.from_states(s[:, : int(part * w)].copy(), 0.1),
+                "m1": OccupancyGrid.from_states(np.rot90(s[:, int(0.3 * w):], 1).copy(), 0.1,
+                                                Rigid2D(2.0, -1.0, 0.3))}
+
+    engines = []
+    for rec in (_Recorder(), None):
+        eng = Engine(EngineParams(merger="auto", rival_mergers=("hough",)))
+        if rec is not None:
+            eng.proposer = rec
+        for version, part in enumerate((0.6, 0.8, 1.0)):
+            for k, g in maps(part).items():
+                eng.update_map(k, g, version)
+            eng.iterate(None)
+        engines.append((eng, rec))
+    (eng, rec), (alone, _) = engines
+    assert rec is not None
+    assert [(e.kind, e.hypothesis, e.score) for e in eng.log] == \
+        [(e.kind, e.hypothesis, e.score) for e in alone.log]
+    plans = [what for kind, what in rec.log if kind == "plan"]
+    made = [what for kind, what in rec.log if kind == "made"]
+    attempts = sum(1 for e in eng.log if e.kind == "propose")
+    # Two re-checks (at 0.8 and at 1.0 of the room), each a fresh proposal and a
+    # Hough second opinion (the hypothesis came from auto's feature matcher), both
+    # planned in that order and then asked for in that order.
+    rechecks = [p for p in plans if len(p) == 2]
+    assert len(rechecks) == 2 and len(made) == attempts + 4
+    for plan in rechecks:
+        i = made.index(plan[0])
+        assert made[i:i + 2] == plan
+    assert {h.merger for h in eng.tree.hypotheses.values()} == {"features"}

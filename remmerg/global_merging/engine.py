@@ -61,7 +61,7 @@ from .components import attempt_component, next_component, tiebreak
 from .cycles import Pending
 from .engine_params import EngineParams, merge_count
 from .events import Event
-from .proposer import LocalProposer, Proposer, planned_requests
+from .proposer import LocalProposer, Proposer, planned_rechecks, planned_requests
 from .settling import keep_alternatives, keep_near_misses, settle_loops
 from .tree import (
     DELETED,
@@ -116,6 +116,7 @@ class Engine:
         self._settled_on: Any = None
         #: Where attempts' local merges are computed (:mod:`remmerg.global_merging.proposer`).
         self.proposer: Proposer = LocalProposer()
+        self._opinions: dict[str, LocalMerger] = {}
 
     # -- maps ---------------------------------------------------------------
     def update_map(self, map_id: str, grid: OccupancyGrid, version: int) -> bool:
@@ -261,6 +262,7 @@ class Engine:
     # -- step 2: re-evaluation and deletion -----------------------------------
     def _reevaluate(self, emit: Callable[[Event], None],
                     should_stop: Callable[[], bool] | None = None) -> None:
+        scored = self._plan_rechecks() if self.proposer.capacity() > 0 else {}
         for hid in self.tree.bottom_up():
             if hid not in self.tree.hypotheses or not self._available(hid):
                 continue
@@ -268,10 +270,14 @@ class Engine:
             versions = self._versions_of(hid)
             if versions == h.versions:
                 continue
-            evaluator = self._evaluator(h.left, h.right)
-            r = evaluator.evaluate(h.transform)
+            hit = scored.get(hid)
+            if hit is not None and hit[0] is self.render(h.left) and \
+                    hit[1] is self.render(h.right) and hit[2] == h.transform:
+                r = hit[3]  # scored on these very renders when the re-checks were planned
+            else:
+                r = self._evaluator(h.left, h.right).evaluate(h.transform)
             if r.score < h.threshold - self.params.keep_margin and self.params.recheck_refine:
-                r = self._retune(h, evaluator)
+                r = self._retune(h, self._evaluator(h.left, h.right))
             h.score, h.versions = r.score, versions
             kw = dict(left=h.left, right=h.right, hypothesis=hid, transform=h.transform,
                       score=r.score, threshold=h.threshold, merger=h.merger)
@@ -288,6 +294,27 @@ class Engine:
             why = f"score {r.score:.3f} < threshold {h.threshold:.3f} on new map data"
             self._delete(hid, why + (f" ({r.reason})" if r.reason else ""), emit)
 
+    def _plan_rechecks(self) -> dict[str, tuple[OccupancyGrid, OccupancyGrid, Rigid2D, EvalResult]]:
+        """Score every hypothesis whose maps changed, on the current renders, and
+        hand the proposer the local merges of the re-judging due among those that
+        pass (:func:`~.proposer.planned_rechecks`): workers compute them while this
+        re-evaluation runs. Returns the scores (with the renders and transform they
+        are for), which the re-evaluation uses while those are unchanged, so nothing
+        is scored twice and nothing is decided differently."""
+        scored, due = {}, []
+        for hid in self.tree.bottom_up():
+            h = self.tree.get(hid)
+            if not self._available(hid) or self._versions_of(hid) == h.versions:
+                continue
+            a, b = self.render(h.left), self.render(h.right)
+            r = self._options.evaluator(a, b).evaluate(h.transform)
+            scored[hid] = (a, b, h.transform, r)
+            if r.score >= h.threshold - self.params.keep_margin:
+                due.append((h, r.score))
+        if due and (planned := planned_rechecks(self, due)):
+            self.proposer.prefetch(planned)
+        return scored
+
     def _retune(self, h: Hypothesis, evaluator: PairEvaluator) -> EvalResult:
         """Before deleting ``h``, hill-climb its transform a little (at most ~4 cells
         and ~2 degrees): grown maps move a right merge by the robots' drift, and a
@@ -300,6 +327,18 @@ class Engine:
             for item in [h.id, *self.tree.ancestors(h.id)]:
                 self._renders.pop(item, None)
         return r
+
+    def _recheck_inputs(self, h: Hypothesis) -> tuple[OccupancyGrid, OccupancyGrid, list[Rigid2D]]:
+        """What re-judging ``h`` proposes on: its items' renders and its rejected transforms."""
+        rejected = [e.hyp.transform if e.hyp.left == h.left else e.hyp.transform.inverse()
+                    for e in self.rejected.for_pair(h.left, h.right)]
+        return self.render(h.left), self.render(h.right), rejected
+
+    def _opinion(self, name: str, a: OccupancyGrid, b: OccupancyGrid, rejected: Any,
+                 options: Any) -> MergeResult:
+        """A second opinion of the rule (``rival_mergers``), through the proposer."""
+        merger = self._opinions.get(name) or self._opinions.setdefault(name, get_merger(name))
+        return self.proposer.propose(merger, a, b, rejected, options or self._options)
 
     def _known(self, h: Hypothesis) -> int:
         return self.render(h.left).known_count() + self.render(h.right).known_count()
@@ -317,17 +356,15 @@ class Engine:
             self._judged.setdefault(h.id, known)
             return ""
         self._judged[h.id] = known
-        a, b = self.render(h.left), self.render(h.right)
-        rejected = [e.hyp.transform if e.hyp.left == h.left else e.hyp.transform.inverse()
-                    for e in self.rejected.for_pair(h.left, h.right)]
-        fresh = self.merger.propose(a, b, rejected, self._options)
+        a, b, rejected = self._recheck_inputs(h)
+        fresh = self.proposer.propose(self.merger, a, b, rejected, self._options)
         mine = Candidate(h.transform, r.score, r.s_occ, r.s_free, r.overlap_cells, h.merger)
         # The rule at the threshold of the items' size (a decisive hypothesis keeps
         # the lower floor as its own threshold, and must stay decisive to hold).
         rule = self.params.accept_rule(max(h.threshold, self.params.threshold_for(
             self.tree.size(h.left) + self.tree.size(h.right))))
         verdict = judge(a, b, MergeResult((mine, *fresh.candidates), merger=h.merger), rule,
-                        options=self._options, rejected=rejected,
+                        options=self._options, rejected=rejected, propose=self._opinion,
                         reference_area=self._reference_area(h.left, h.right),
                         evaluate=self._evaluator(h.left, h.right).evaluate, cell=self._cell(h.left),
                         extra=self._doubted(h.left, h.right, h.threshold - rule.ambiguity,

@@ -34,7 +34,8 @@ from .tree import PROPOSAL
 if TYPE_CHECKING:
     from .engine import Engine
 
-__all__ = ["LocalProposer", "ProposalRequest", "Proposer", "content_hash", "planned_requests"]
+__all__ = ["LocalProposer", "ProposalRequest", "Proposer", "content_hash", "planned_rechecks",
+           "planned_requests"]
 
 
 def content_hash(grid: OccupancyGrid) -> str:
@@ -117,6 +118,34 @@ def planned_requests(engine: Engine, count: int) -> list[ProposalRequest]:
         out.append(ProposalRequest.make(engine.merger.name, engine.render(left),
                                         engine.render(right), _rejections(engine, left, right),
                                         engine._options))
+    return out
+
+
+def planned_rechecks(engine: Engine, passing: Sequence[tuple[Any, float]]) -> list[ProposalRequest]:
+    """The local merges of the re-judging the engine's re-evaluation will do
+    (``Engine._rejudge``), for ``passing``: (hypothesis, its score on the current
+    maps) of those that still hold, bottom-up. A hypothesis is re-judged when its
+    two items grew by ``recheck_guard`` known cells since it was last judged: a
+    fresh proposal of the engine's merger, and the rule's second opinions
+    (``rival_mergers`` other than the hypothesis's own merger), on its items'
+    renders. A re-judging that deletes a hypothesis deletes what depends on it, so
+    some planned requests may go unused; a retuned transform changes its
+    ancestors' renders, so theirs miss and are computed by the engine."""
+    p = engine.params
+    if p.recheck_guard <= 0:
+        return []
+    out = []
+    for h, score in passing:
+        if score < h.threshold or h.id in engine._support:
+            continue
+        known = engine._known(h)
+        if known < (1.0 + p.recheck_guard) * engine._judged.get(h.id, known):
+            continue
+        a, b, rejected = engine._recheck_inputs(h)
+        out.append(ProposalRequest.make(engine.merger.name, a, b, rejected, engine._options))
+        if p.ambiguity > 0:
+            out += [ProposalRequest.make(name, a, b, rejected, engine._options)
+                    for name in p.rival_mergers if name != h.merger]
     return out
 
 

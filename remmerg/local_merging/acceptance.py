@@ -273,7 +273,9 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
           *, options: MergeOptions | None = None,
           evaluate: Callable[[Rigid2D], EvalResult] | None = None,
           extra: Sequence[tuple[Rigid2D, float, int]] = (), cell: float | None = None,
-          rejected: Sequence[Rigid2D] = (), reference_area: float | None = None) -> Verdict:
+          rejected: Sequence[Rigid2D] = (), reference_area: float | None = None,
+          propose: Callable[[str, OccupancyGrid, OccupancyGrid, Sequence[Rigid2D],
+                             MergeOptions | None], MergeResult] | None = None) -> Verdict:
     """Apply the acceptance rule to ``result``'s best candidate (b placed in a).
 
     Parameters
@@ -301,6 +303,11 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
         default the smaller map's. The engine passes, for a merge of components,
         the largest local map of the smaller side (:func:`reference_area`), so that
         the share is per contributing map and does not fall as components grow.
+    propose
+        ``propose(merger name, a, b, rejected, options)``: where the second opinions
+        (``rule.rival_mergers``) are computed; default here, by
+        :func:`~remmerg.local_merging.local_merger.get_merger` (the engine passes its
+        proposer, so that workers may compute them: same inputs, same result).
 
     Returns
     -------
@@ -352,7 +359,7 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
     won = best.merger or result.merger
     opinions = [(c.transform, c.score, c.overlap_cells) for name in rule.rival_mergers
                 if rule.ambiguity > 0 and name != won
-                for c in get_merger(name).propose(a, b, rejected, options).candidates]
+                for c in (propose or _propose_here)(name, a, b, rejected, options).candidates]
     pool += [(t, s) for t, s, n in (*extra, *opinions) if counts(n)]
     rival = best_rival(pool, best.transform, dist=dist, angle=angle)
     if rule.ambiguity > 0 and rule.probe_rivals:
@@ -388,6 +395,11 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
                                cell=cell)
     return Verdict(not refusal, best.score, rule.threshold, rival, frac, refusal, note,
                    alternatives)
+
+
+def _propose_here(name: str, a: OccupancyGrid, b: OccupancyGrid, rejected: Sequence[Rigid2D],
+                  options: MergeOptions | None) -> MergeResult:
+    return get_merger(name).propose(a, b, rejected, options)
 
 
 def pinned(a: OccupancyGrid, b: OccupancyGrid, t: Rigid2D, rule: AcceptRule,
