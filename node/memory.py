@@ -60,10 +60,11 @@ def malloc_trim() -> bool | None:
     return bool(fn(0))
 
 
-def rss_mib() -> float | None:
-    """This process's resident set size in MiB (None without /proc)."""
+def rss_mib(pid: int | str = "self") -> float | None:
+    """The resident set size of process ``pid`` (default this one) in MiB; None
+    without /proc or once it has gone."""
     try:
-        with open("/proc/self/status", encoding="ascii") as f:
+        with open(f"/proc/{pid}/status", encoding="ascii") as f:
             for line in f:
                 if line.startswith("VmRSS:"):
                     return int(line.split()[1]) / 1024

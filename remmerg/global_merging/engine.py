@@ -274,10 +274,12 @@ class Engine:
             if hit is not None and hit[0] is self.render(h.left) and \
                     hit[1] is self.render(h.right) and hit[2] == h.transform:
                 r = hit[3]  # scored on these very renders when the re-checks were planned
+                evaluator = None
             else:
-                r = self._evaluator(h.left, h.right).evaluate(h.transform)
+                evaluator = self._evaluator(h.left, h.right)
+                r = evaluator.evaluate(h.transform)
             if r.score < h.threshold - self.params.keep_margin and self.params.recheck_refine:
-                r = self._retune(h, self._evaluator(h.left, h.right))
+                r = self._retune(h, evaluator or self._evaluator(h.left, h.right))
             h.score, h.versions = r.score, versions
             kw = dict(left=h.left, right=h.right, hypothesis=hid, transform=h.transform,
                       score=r.score, threshold=h.threshold, merger=h.merger)
@@ -328,6 +330,18 @@ class Engine:
                 self._renders.pop(item, None)
         return r
 
+    def _recheck_due(self, h: Hypothesis, score: float) -> tuple[int, bool] | None:
+        """None if ``h``, scoring ``score``, is not re-judged at all; else its items'
+        known cells now and whether they grew by ``recheck_guard`` since it was last
+        judged (then it is re-judged). Reads only."""
+        grow = self.params.recheck_guard
+        if grow <= 0 or score < h.threshold or h.id in self._support:
+            # A loop-closed hypothesis was accepted *because* its pair alone is
+            # ambiguous; the loop, not the pair, is its evidence.
+            return None
+        known = self._known(h)
+        return known, known >= (1.0 + grow) * self._judged.get(h.id, known)
+
     def _recheck_inputs(self, h: Hypothesis) -> tuple[OccupancyGrid, OccupancyGrid, list[Rigid2D]]:
         """What re-judging ``h`` proposes on: its items' renders and its rejected transforms."""
         rejected = [e.hyp.transform if e.hyp.left == h.left else e.hyp.transform.inverse()
@@ -346,13 +360,11 @@ class Engine:
     def _rejudge(self, h: Hypothesis, r: EvalResult) -> str:
         """The acceptance rule's refusal of ``h`` on grown maps ("" if it holds, or
         if its maps have not grown by ``recheck_guard`` since it was last judged)."""
-        grow = self.params.recheck_guard
-        if grow <= 0 or h.score < h.threshold or h.id in self._support:
-            # A loop-closed hypothesis was accepted *because* its pair alone is
-            # ambiguous; the loop, not the pair, is its evidence.
+        due = self._recheck_due(h, h.score)
+        if due is None:
             return ""
-        known = self._known(h)
-        if known < (1.0 + grow) * self._judged.get(h.id, known):
+        known, grown = due
+        if not grown:
             self._judged.setdefault(h.id, known)
             return ""
         self._judged[h.id] = known
@@ -533,12 +545,10 @@ class Engine:
                                  reason=verdict.refusal))
                 self._keep_alternatives(left, right, verdict)
                 return False
-        if verdict is not None and verdict.accepted and score < thr:
-            # Decisive under the threshold: the hypothesis keeps the rule's floor.
+        if verdict is not None and score < thr:
             note = f"{note}; {verdict.note}" if note and verdict.note else (note or verdict.note)
-            thr = verdict.threshold
-        elif verdict is not None and score < thr and verdict.note:
-            note = f"{note}; {verdict.note}" if note else verdict.note
+            if verdict.accepted:  # decisive under the threshold: it keeps the rule's floor
+                thr = verdict.threshold
         if score <= 0.0:
             # EvaLIM is exactly 0 only when no candidate shared enough known cells:
             # that is no evidence against any transform, so nothing is rejected.

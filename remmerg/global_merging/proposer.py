@@ -132,14 +132,10 @@ def planned_rechecks(engine: Engine, passing: Sequence[tuple[Any, float]]) -> li
     some planned requests may go unused; a retuned transform changes its
     ancestors' renders, so theirs miss and are computed by the engine."""
     p = engine.params
-    if p.recheck_guard <= 0:
-        return []
     out = []
     for h, score in passing:
-        if score < h.threshold or h.id in engine._support:
-            continue
-        known = engine._known(h)
-        if known < (1.0 + p.recheck_guard) * engine._judged.get(h.id, known):
+        due = engine._recheck_due(h, score)
+        if due is None or not due[1]:
             continue
         a, b, rejected = engine._recheck_inputs(h)
         out.append(ProposalRequest.make(engine.merger.name, a, b, rejected, engine._options))

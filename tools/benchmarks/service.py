@@ -146,13 +146,10 @@ class Probe:
 
 
 def _rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return float("nan")
+    from remmerg.node.memory import rss_mib
+
+    rss = rss_mib(pid)
+    return float("nan") if rss is None else rss
 
 
 def _proc_cpu(pid: int) -> float:
