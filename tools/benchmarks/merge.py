@@ -88,6 +88,10 @@ class FleetResult:
     by_loop: int = 0
     ceil20: int = 0
     ceil10: int = 0
+    #: :func:`decidable_ceiling` (-1: not measured) and why the other pairs sharing
+    #: >= 20 % are not decidable.
+    decidable: int = -1
+    undecidable: dict[str, int] = field(default_factory=dict)
     refused_right: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -169,6 +173,48 @@ def ceilings(fleet: Any, params: EngineParams) -> tuple[int, int]:
                  for lim in (0.2, 0.1))  # type: ignore[return-value]
 
 
+def decidable_ceiling(fleet: Any, params: EngineParams) -> tuple[int, dict[str, int]]:
+    """The largest group reachable through pairs the rule would accept if the
+    search had found the truth: for every pair of final maps whose true placement
+    overlaps >= 20 % of the smaller map, the truth (hill-climbed on EvaLIM, as the
+    mergers polish their bests) is put first among the merger's own candidates and
+    judged by the engine's rule at the threshold, second opinion and probes included.
+    What separates the connectivity ceiling from this one is evidence no EvaLIM
+    rule on the pair can use: the truth not scoring clearly above a distinct
+    placement (ambiguous; a repeated or symmetric world), too little shared (thin),
+    shared walls all one way (degenerate), or a truth under the decisive floor.
+    Returns (largest group, {reason: pairs}) over the pairs sharing >= 20 %."""
+    from remmerg.local_merging.acceptance import judge
+    from remmerg.local_merging.local_merger import Candidate, MergeResult, get_merger
+    from remmerg.local_merging.refinement import refine
+
+    names = sorted(fleet.maps)
+    opts, rule = params.merge_options(), params.accept_rule(params.threshold)
+    merger = get_merger(params.merger)
+    links, why = [], {}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            ga, gb = fleet.maps[a], fleet.maps[b]
+            ev = opts.evaluator(ga, gb)
+            truth = fleet.truth[a].inverse() @ fleet.truth[b]
+            r = ev.evaluate(truth)
+            if r.overlap_cells < 0.2 * max(1, min(ga.known_count(), gb.known_count())):
+                continue
+            t, r = refine(ev.evaluate, truth, max(ga.resolution, gb.resolution))
+            found = merger.propose(ga, gb, (), opts)
+            res = MergeResult((Candidate.scored(t, r, "oracle"), *found.candidates), merger="oracle")
+            verdict = judge(ga, gb, res, rule, options=opts, evaluate=ev.evaluate)
+            if verdict.accepted:
+                links.append((a, b))
+                continue
+            reason = verdict.refusal or verdict.note or "under the threshold"
+            if r.score < rule.threshold and not rule.decides_below(r.score):
+                reason = "under the floor"
+            key = reason.split(":")[0].split(" ")[0]
+            why[key] = why.get(key, 0) + 1
+    return largest_connected(names, links), why
+
+
 def engine_params(args: argparse.Namespace, seed: int) -> EngineParams:
     return EngineParams(merger=args.merger, adaptive=args.adaptive, seed=seed,
                         component_merging=args.component_merging,
@@ -217,6 +263,8 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace,
                         res.refused_right[why] = res.refused_right.get(why, 0) + 1
     res.seconds = time.perf_counter() - t0
     res.ceil20, res.ceil10 = ceilings(fleet, params)
+    if args.decidable and (final or "final" not in args.modes.split(",")):
+        res.decidable, res.undecidable = decidable_ceiling(fleet, params)
     summary = eng.summary()
     res.largest = summary["largest"]
     res.final_hyps = len(summary["hypotheses"])
@@ -264,9 +312,15 @@ def quality(args: argparse.Namespace) -> list[FleetResult]:
         for r in pool.map(_run_one, jobs):
             out.append(r)
             print(f"  {r.mode:6s} {r.world:20s} robots {r.robots} seed {r.seed}: largest "
-                  f"{r.largest}/{r.robots} (ceilings {r.ceil20}/{r.ceil10}), gross {r.gross}, "
+                  f"{r.largest}/{r.robots} (ceilings {r.ceil20}/{r.ceil10}"
+                  f"{f', decidable {r.decidable} {r.undecidable}' if r.decidable >= 0 else ''}), gross {r.gross}, "
                   f"near {r.near}, loop-closed {r.by_loop}, refused right {r.refused_right}, {r.seconds:.1f} s",
                   file=sys.stderr, flush=True)
+    # The decidable ceiling is of the final maps: measured once per fleet.
+    measured = {(r.world, r.seed): r for r in out if r.decidable >= 0}
+    for r in out:
+        if r.decidable < 0 and (m := measured.get((r.world, r.seed))):
+            r.decidable, r.undecidable = m.decidable, m.undecidable
     return out
 
 
@@ -426,14 +480,18 @@ def pair_rule(args: argparse.Namespace) -> dict[str, int]:
 
 
 def print_quality(rows: list[FleetResult]) -> None:
+    dec = any(r.decidable >= 0 for r in rows)
     print("| mode | world | seed | robots | largest | largest right | ceiling 20 % / 10 % "
-          "| gross (>20 cells/10 deg) | near (3-20 cells) | accepted ever | deleted "
+          + ("| decidable (not: why) " if dec else "")
+          + "| gross (>20 cells/10 deg) | near (3-20 cells) | accepted ever | deleted "
           "| wrong accepted / deleted | right candidates refused | time s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if dec else ""))
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in sorted(r.refused_right.items())) or "-"
+        why = ", ".join(f"{k} {v}" for k, v in sorted(r.undecidable.items()))
         print(f"| {r.mode} | {r.world} | {r.seed} | {r.robots} | {r.largest} ({r.largest_pct:.0f} %) "
               f"| {r.largest_right} | {r.ceil20} / {r.ceil10} "
+              + (f"| {r.decidable}{f' ({why})' if why else ''} " if dec else "") +
               f"| {r.gross} | {r.near} | {r.accepted} | {r.deleted} "
               f"| {r.wrong_accepted} / {r.wrong_deleted} | {refused} | {r.seconds:.1f} |")
     for mode in sorted({r.mode for r in rows}):
@@ -445,6 +503,7 @@ def print_quality(rows: list[FleetResult]) -> None:
         print(f"| **{mode}, mean of {n}** | | | {sum(r.robots for r in sel) / n:.1f} "
               f"| **{pct(lambda r: r.largest):.1f} %** | {pct(lambda r: r.largest_right):.1f} % "
               f"| {pct(lambda r: r.ceil20):.1f} % / {pct(lambda r: r.ceil10):.1f} % "
+              + (f"| {pct(lambda r: r.decidable):.1f} % " if dec else "") +
               f"| **{sum(r.gross for r in sel)}** | {sum(r.near for r in sel)} "
               f"| {sum(r.accepted for r in sel)} | {sum(r.deleted for r in sel)} "
               f"| {sum(r.wrong_accepted for r in sel)} / {sum(r.wrong_deleted for r in sel)} | "
@@ -522,6 +581,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="overlap a probe / second-opinion rival needs (fraction of the smaller map)")
     p.add_argument("--no-retune", action="store_true",
                    help="delete a hypothesis under its threshold without retuning it first")
+    p.add_argument("--decidable", action="store_true",
+                   help="also the decidable ceiling: the largest group through pairs (sharing "
+                        ">= 20 %%) whose truth the rule would accept had the search found it, "
+                        "and why the others are not (adds a search per such pair)")
     p.add_argument("--tol-cells", type=float, default=3.0)
     p.add_argument("--tol-deg", type=float, default=3.0)
     p.add_argument("--skip-quality", action="store_true")
