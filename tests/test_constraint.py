@@ -131,7 +131,10 @@ def test_component_merging_applies_the_same_test():
     from remmerg.global_merging.engine import Engine, EngineParams
     from tests.test_engine import SmallOnlyMerger, crop
 
-    engine = Engine(EngineParams(merger="small", min_overlap=700, component_merging=True),
+    # (part_merging off: a merge through the pair B, C alone is judged as that pair
+    # is, with the slide search, which finds it pinned: tests/test_engine.py)
+    engine = Engine(EngineParams(merger="small", min_overlap=700, component_merging=True,
+                                 part_merging=False),
                     SmallOnlyMerger())
     engine.update_map("A", crop("A", 20, 65), 0)
     engine.update_map("B", crop("B", 40, 85), 0)

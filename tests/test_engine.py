@@ -259,9 +259,15 @@ def test_the_guards_refuse_the_ambiguous_early_merges(ratio):
     else:
         # The ratio keeps B + C (the rival leaves 9x its disagreement), but A has
         # a distinct placement scoring 1.000 against B + C at this stage: refused.
-        assert summary["largest"] == 2
         last = [ev for ev, _ in stages[-1] if ev.kind == "fail" and ev.right == "A"]
-        assert last and "ambiguous: best distinct rival 1.000" in last[-1].reason
+        assert last and "ambiguous: best distinct rival 1.000" in last[0].reason
+        # A and one map of B + C alone are not ambiguous: that pair joins A to them.
+        assert summary["largest"] == 3
+        assert any(ev.kind == "accept" and "through" in ev.reason for ev, _ in stages[-1])
+        assert_global_map_holds_every_local_map(engine, summary)
+        without = staged_engine(ambiguity_ratio=ratio, part_merging=False)
+        run_stages(without)
+        assert without.summary()["largest"] == 2
 
 
 def test_save_load_restores_an_identical_engine():
@@ -379,7 +385,8 @@ def test_component_merging_escapes_a_deadlock():
 
 
 def test_without_component_merging_the_deadlock_stays():
-    engine = Engine(EngineParams(merger="small", component_merging=False, min_overlap=700),
+    engine = Engine(EngineParams(merger="small", component_merging=False, part_merging=False,
+                                 min_overlap=700),
                     SmallOnlyMerger())
     engine.update_map("A", crop("A", 20, 65), 0)
     engine.update_map("B", crop("B", 40, 85), 0)
@@ -388,6 +395,36 @@ def test_without_component_merging_the_deadlock_stays():
     for _ in range(6):
         engine.iterate()
     assert engine.summary()["largest"] == 2
+
+
+def test_a_pair_of_maps_merges_their_components_out_of_a_deadlock():
+    # The merger gives up on A + B's render, so C cannot join it as an item; the
+    # pair B, C alone is a merge the rule accepts, and it carries C to A + B.
+    engine = Engine(EngineParams(merger="small", min_overlap=700, min_constraint=0.0),
+                    SmallOnlyMerger())
+    engine.update_map("A", crop("A", 20, 65), 0)
+    engine.update_map("B", crop("B", 40, 85), 0)
+    engine.iterate()
+    assert engine.summary()["largest"] == 2
+    engine.update_map("C", crop("C", 65, 120), 0)
+    events = [e for _ in range(6) for e in engine.iterate()]
+    summary = engine.summary()
+    assert summary["largest"] == 3
+    accepted = [e for e in events if e.kind == "accept"]
+    assert len(accepted) == 1 and "through" in accepted[0].reason
+    root = summary["roots"][0]
+    pose = summary["maps"]["C"]
+    assert Rigid2D(pose["x"], pose["y"], pose["yaw"]).close_to(
+        true_rel(engine.tree.leftmost(root), "C"), dist=RES, angle=1e-6)
+    # Its evidence is the pair: re-judging judges B and C, at their placement.
+    left, right, t = engine._judged_pair(engine.tree.get(root))
+    assert {left, right} == {"B", "C"}
+    assert (t if left == "B" else t.inverse()).close_to(true_rel("B", "C"), dist=RES, angle=1e-6)
+    # ... and the pair is part of the persisted state.
+    again = unpack_state(pack_state(engine), SmallOnlyMerger())
+    assert again._through == engine._through and root in again._through
+    # Every pair of maps was tried once on these versions: nothing more to attempt.
+    assert [e for e in engine.iterate() if e.kind == "propose"] == []
 
 
 def test_stale_versions_are_ignored():

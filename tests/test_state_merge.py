@@ -318,3 +318,17 @@ def test_evidence_scores_hypotheses_on_the_newest_maps():
           **evidence(_pair_state([bad], versions={"r0": 1, "r1": 1}), {"r0": g0, "r1": g1})}
     assert ev[good.id] > 0.95 > ev[bad.id]
     assert evidence(_pair_state([good], versions={"r0": 1, "r1": 1}), {"r0": g0}) == {}
+
+
+def test_the_pair_a_hypothesis_was_accepted_through_is_carried():
+    h1 = Hypothesis.make("r0", "r1", Rigid2D(1.0, 0.0, 0.0), 0.96, 0.95, cell=CELL)
+    h2 = Hypothesis.make(h1.id, "r2", Rigid2D(0.0, 2.0, 0.0), 0.90, 0.85, cell=CELL)
+    a, b = _pair_state([h1, h2]), _pair_state([h1, h2])
+    a["through"] = {h2.id: ["r1", "r2"]}
+    m = merge_states(a, b)
+    assert m["through"] == {h2.id: ["r1", "r2"]}
+    assert Engine.from_state(m)._through == {h2.id: ("r1", "r2")}
+    # Two sides that say different pairs keep neither; a hypothesis gone keeps none.
+    b["through"] = {h2.id: ["r0", "r2"]}
+    assert merge_states(a, b)["through"] == {}
+    assert merge_states(a, _pair_state([], [(h1, DELETED)]))["through"] == {}

@@ -61,6 +61,7 @@ from .components import attempt_component, next_component, tiebreak
 from .cycles import Pending
 from .engine_params import EngineParams, merge_count
 from .events import Event
+from .parts import attempt_part, next_part
 from .proposer import LocalProposer, Proposer, planned_rechecks, planned_requests
 from .settling import keep_alternatives, keep_near_misses, settle_loops
 from .tree import (
@@ -112,6 +113,9 @@ class Engine:
         self._alternatives: dict[tuple[str, str], Pending] = {}
         #: Hypotheses accepted by a closed loop -> the loop's other hypothesis.
         self._support: dict[str, str] = {}
+        #: Hypotheses accepted through a pair of their maps (:mod:`.parts`) -> that
+        #: pair (the map in the left item, the map in the right one).
+        self._through: dict[str, tuple[str, str]] = {}
         #: What :func:`~.settling.settle_loops` last found no loop in (not persisted).
         self._settled_on: Any = None
         #: Where attempts' local merges are computed (:mod:`remmerg.global_merging.proposer`).
@@ -199,6 +203,8 @@ class Engine:
                 self._attempt(*pair, emit)
             elif self.params.component_merging and (comp := self._next_component()) is not None:
                 self._attempt_component(*comp, emit)
+            elif self.params.part_merging and (part := next_part(self)) is not None:
+                attempt_part(self, *part, emit)
             else:
                 break
             attempts += 1
@@ -343,10 +349,24 @@ class Engine:
         return known, known >= (1.0 + grow) * self._judged.get(h.id, known)
 
     def _recheck_inputs(self, h: Hypothesis) -> tuple[OccupancyGrid, OccupancyGrid, list[Rigid2D]]:
-        """What re-judging ``h`` proposes on: its items' renders and its rejected transforms."""
-        rejected = [e.hyp.transform if e.hyp.left == h.left else e.hyp.transform.inverse()
-                    for e in self.rejected.for_pair(h.left, h.right)]
-        return self.render(h.left), self.render(h.right), rejected
+        """What re-judging ``h`` proposes on: the renders of the pair it is judged on
+        (:meth:`_judged_pair`) and that pair's rejected transforms."""
+        left, right, _ = self._judged_pair(h)
+        rejected = [e.hyp.transform if e.hyp.left == left else e.hyp.transform.inverse()
+                    for e in self.rejected.for_pair(left, right)]
+        return self.render(left), self.render(right), rejected
+
+    def _judged_pair(self, h: Hypothesis) -> tuple[str, str, Rigid2D]:
+        """(left, right, transform) that re-judging ``h`` judges: its items, or, for
+        a hypothesis accepted through a pair of its maps (:mod:`.parts`), that pair
+        and the maps' placement the hypothesis implies (its evidence)."""
+        through = self._through.get(h.id)
+        if through is not None:
+            p, q = through
+            pl, pr = self.tree.map_poses(h.left).get(p), self.tree.map_poses(h.right).get(q)
+            if pl is not None and pr is not None:
+                return p, q, pl.inverse() @ h.transform @ pr
+        return h.left, h.right, h.transform
 
     def _opinion(self, name: str, a: OccupancyGrid, b: OccupancyGrid, rejected: Any,
                  options: Any) -> MergeResult:
@@ -368,18 +388,23 @@ class Engine:
             self._judged.setdefault(h.id, known)
             return ""
         self._judged[h.id] = known
+        left, right, t = self._judged_pair(h)
         a, b, rejected = self._recheck_inputs(h)
         fresh = self.proposer.propose(self.merger, a, b, rejected, self._options)
-        mine = Candidate(h.transform, r.score, r.s_occ, r.s_free, r.overlap_cells, h.merger)
-        # The rule at the threshold of the items' size (a decisive hypothesis keeps
-        # the lower floor as its own threshold, and must stay decisive to hold).
-        rule = self.params.accept_rule(max(h.threshold, self.params.threshold_for(
-            self.tree.size(h.left) + self.tree.size(h.right))))
+        if (left, right) == (h.left, h.right):
+            # The rule at the threshold of the items' size (a decisive hypothesis keeps
+            # the lower floor as its own threshold, and must stay decisive to hold).
+            thr = max(h.threshold, self.params.threshold_for(self.tree.size(left) + self.tree.size(right)))
+        else:  # accepted through a pair of maps: that pair is judged as the pair it is
+            r = self._evaluator(left, right).evaluate(t)
+            thr = self.params.threshold_for(2)
+        mine = Candidate(t, r.score, r.s_occ, r.s_free, r.overlap_cells, h.merger)
+        rule = self.params.accept_rule(thr)
         verdict = judge(a, b, MergeResult((mine, *fresh.candidates), merger=h.merger), rule,
                         options=self._options, rejected=rejected, propose=self._opinion,
-                        reference_area=self._reference_area(h.left, h.right),
-                        evaluate=self._evaluator(h.left, h.right).evaluate, cell=self._cell(h.left),
-                        extra=self._doubted(h.left, h.right, h.threshold - rule.ambiguity,
+                        reference_area=self._reference_area(left, right),
+                        evaluate=self._evaluator(left, right).evaluate, cell=self._cell(left),
+                        extra=self._doubted(left, right, min(h.threshold, thr) - rule.ambiguity,
                                             fresh.skipped))
         if mine.score < rule.threshold and not verdict.accepted:
             return verdict.note or "no longer decisive"
@@ -401,6 +426,7 @@ class Engine:
         self.history.prune(h.id for h in out.deleted)
         for h in out.deleted:
             self._judged.pop(h.id, None)
+            self._through.pop(h.id, None)
             partner = self._support.pop(h.id, None)
             if partner is not None:
                 self._support.pop(partner, None)
@@ -459,18 +485,32 @@ class Engine:
     # -- step 4: attempts and decisions ---------------------------------------
     def _attempt(self, a: str, b: str, sig: str, emit: Callable[[Event], None]) -> bool:
         left, right = self._orient(a, b)
+        res, verdict, thr = self._judge_pair(left, right, sig, emit)
+        best = res.best
+        if best is None or verdict is None:
+            return False
+        return self._decide(left, right, best.transform, best.score, thr,
+                            best.merger or res.merger or self.merger.name, "", emit, verdict)
+
+    def _judge_pair(self, left: str, right: str, sig: str, emit: Callable[[Event], None],
+                    note: str = "") -> tuple[MergeResult, Verdict | None, float]:
+        """A local merge of ``left`` and ``right`` (``right`` placed in ``left``),
+        recorded in the history under ``sig`` and judged by the rule at the
+        threshold of their size: (result, verdict or None without a candidate,
+        threshold). Near misses under the threshold are kept for loop settling."""
         rejected = self._usable_rejections(left, right, emit)
         res = self._propose(left, right, rejected)
         self.history.record(left, right, sig)
         thr = self.params.threshold_for(self.tree.size(left) + self.tree.size(right))
         best = res.best
+        pre = f"{note}: " if note else ""
         emit(self._event("propose", left=left, right=right, transform=best and best.transform,
                          score=best and best.score, threshold=thr, merger=res.merger,
-                         reason=f"{len(res.candidates)} candidates, {len(rejected)} rejected skipped"))
+                         reason=f"{pre}{len(res.candidates)} candidates, {len(rejected)} rejected skipped"))
         if best is None:
             emit(self._event("fail", left=left, right=right, threshold=thr, merger=res.merger,
-                             reason=res.reason or "no candidate"))
-            return False
+                             reason=pre + (res.reason or "no candidate")))
+            return res, None, thr
         rule = self.params.accept_rule(thr)
         extra: list[tuple[Rigid2D, float, int]] = []
         if rule.ambiguity > 0 and (best.score >= thr or rule.decides_below(best.score)):
@@ -483,8 +523,7 @@ class Engine:
                         reference_area=self._reference_area(left, right))
         if best.score < thr and not verdict.accepted:
             self._keep_near_misses(left, right, res, thr, rule)
-        return self._decide(left, right, best.transform, best.score, thr,
-                            best.merger or res.merger or self.merger.name, "", emit, verdict)
+        return res, verdict, thr
 
     def _keep_near_misses(self, left: str, right: str, res: MergeResult, thr: float,
                           rule: Any) -> None:
@@ -620,6 +659,7 @@ class Engine:
                 "pending": [e.to_dict() for e in self._pending], "judged": dict(self._judged),
                 "alternatives": [p.to_dict() for p in self._alternatives.values()],
                 "support": dict(self._support),
+                "through": {k: list(v) for k, v in self._through.items()},
                 "log": [e.to_dict() for e in self.log]}
 
     @classmethod
@@ -642,6 +682,8 @@ class Engine:
             alts = [Pending.from_dict(d) for d in state.get("alternatives", [])]
             eng._alternatives = {p.key(): p for p in alts}
             eng._support = {str(k): str(v) for k, v in dict(state.get("support", {})).items()}
+            eng._through = {str(k): (str(v[0]), str(v[1]))
+                            for k, v in dict(state.get("through", {})).items()}
             eng.log.extend(Event.from_dict(d) for d in state.get("log", []))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise WireFormatError(f"malformed engine state: {exc!r}") from exc

@@ -50,6 +50,10 @@ class EngineParams:
     its threshold (0: the thesis's rule). ``component_merging`` tries, once every
     pair of top-level items has been attempted on its current data, a top-level item
     against the parts of another (thesis 5.3.3's proposal; off by default).
+    ``part_merging`` (on; session 7) tries then a pair of local maps, one in each of
+    two top-level items, never attempted on those maps' versions: if the rule
+    accepts their merge as it would two lone maps', the items are merged by it
+    (:mod:`.parts`).
 
     Three acceptance guards are not in the thesis (set all to 0 for its rule): a
     passing candidate is refused when a distinct placement (beyond ``rival_cells``
@@ -85,6 +89,7 @@ class EngineParams:
     threshold: float = DEFAULT_THRESHOLD
     adaptive: bool = True
     component_merging: bool = False
+    part_merging: bool = True
     t_max: float | None = None
     merger: str = "hough"
     seed: int = 0

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 from ..local_merging.local_merger import LocalMerger, MergeOptions, MergeResult
 from ..maps.grid import OccupancyGrid
 from ..maps.transform import Rigid2D
+from .parts import part_order
 from .tree import PROPOSAL
 
 if TYPE_CHECKING:
@@ -101,7 +102,8 @@ def planned_requests(engine: Engine, count: int) -> list[ProposalRequest]:
     in the order of ``Engine._next_pair`` (an attempt only records its own pair in the
     history, so that order is the sorted one), each with its oriented maps, the
     rejected transforms ``Engine._usable_rejections`` will give it (computed without
-    releasing anything) and the engine's options."""
+    releasing anything) and the engine's options; after them, with ``part_merging``,
+    the pairs of maps across items the engine tries next (:func:`.parts.part_order`)."""
     top = engine._top()
     keyed = []
     for i, a in enumerate(top):
@@ -118,6 +120,12 @@ def planned_requests(engine: Engine, count: int) -> list[ProposalRequest]:
         out.append(ProposalRequest.make(engine.merger.name, engine.render(left),
                                         engine.render(right), _rejections(engine, left, right),
                                         engine._options))
+    if len(out) < count and engine.params.part_merging and not engine.params.component_merging:
+        # Then the pairs of maps across items (:mod:`.parts`), in the order taken.
+        for p, q, *_ in part_order(engine)[:count - len(out)]:
+            out.append(ProposalRequest.make(engine.merger.name, engine.render(p),
+                                            engine.render(q), _rejections(engine, p, q),
+                                            engine._options))
     return out
 
 

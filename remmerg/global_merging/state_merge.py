@@ -263,6 +263,20 @@ def _merge_support(a: Mapping[str, Any], b: Mapping[str, Any], tree_ids: set[str
     return dict(sorted(out.items()))
 
 
+def _merge_through(a: Mapping[str, Any], b: Mapping[str, Any], tree_ids: set[str]) -> dict[str, list[str]]:
+    """Hypotheses accepted through a pair of their maps (:mod:`.parts`), of both
+    sides, that are in the tree; one the two sides record through different pairs
+    keeps neither (its re-judging then judges its two items)."""
+    seen: dict[str, list[str] | None] = {}
+    for s in (a, b):
+        for hid, pq in dict(s.get("through", {})).items():
+            if hid not in tree_ids:
+                continue
+            pair = [str(pq[0]), str(pq[1])]
+            seen[hid] = pair if seen.get(hid, pair) == pair else None
+    return {h: pq for h, pq in sorted(seen.items()) if pq is not None}
+
+
 def _merge_params(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
     """Equal parameters as they are; different ones: the smaller by content (the
     fleet should run one configuration; this only keeps the result symmetric)."""
@@ -348,6 +362,7 @@ def _merge(a: dict[str, Any], b: dict[str, Any], ev: Mapping[str, float],
         "judged": dict(sorted(judged.items())),
         "alternatives": _merge_alternatives(a, b, set(maps)),
         "support": _merge_support(a, b, tree_ids),
+        "through": _merge_through(a, b, tree_ids),
         "log": _union_sorted([*a.get("log", []), *b.get("log", [])], log_size),
         "origin": origin if origin is not None else min(origins, default=""),
     }
@@ -377,6 +392,8 @@ def canonical(state: Mapping[str, Any]) -> dict[str, Any]:
         "alternatives": sorted(s.get("alternatives", []),
                                key=lambda p: pair_key(str(p["left"]), str(p["right"]))),
         "support": dict(sorted(dict(s.get("support", {})).items())),
+        "through": {str(k): [str(v[0]), str(v[1])]
+                    for k, v in sorted(dict(s.get("through", {})).items())},
         "log": _union_sorted(s.get("log", [])),
         "origin": str(s.get("origin", "")),
     }
