@@ -115,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "table 5.6 (default: on; --no-adaptive: the fixed H)")
     p.add_argument("--component-merging", action="store_true",
                    help="in a deadlock, try an item against the parts of another")
+    p.add_argument("--part-merging", action=argparse.BooleanOptionalAction,
+                   default=EngineParams().part_merging,
+                   help="in a deadlock, merge two items through a pair of their maps that the "
+                        "acceptance rule accepts as two lone maps (default: on; "
+                        "--no-part-merging: items only as wholes, the thesis's way)")
     add_guard_options(p)
     p.add_argument("--recheck-guard", type=float, default=EngineParams().recheck_guard,
                    metavar="G", help="judge a passing hypothesis again by the acceptance rule "
@@ -201,7 +206,8 @@ def parse_config(argv: list[str] | None) -> MergeConfig:
         _check(not r.robot.startswith("h-"), f"{p}: map ids may not start with 'h-'")
         seen[r.robot] = p
     params = EngineParams(hset=a.hset, d_max=a.dmax, threshold=a.threshold, adaptive=a.adaptive,
-                          component_merging=a.component_merging, t_max=a.t_max,
+                          component_merging=a.component_merging,
+                          part_merging=a.part_merging, t_max=a.t_max,
                           merger=merger, seed=a.seed, ambiguity=a.ambiguity,
                           accept_overlap=a.accept_overlap, min_constraint=a.min_constraint,
                           recheck_guard=a.recheck_guard, ambiguity_ratio=a.ambiguity_ratio,

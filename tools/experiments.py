@@ -65,13 +65,14 @@ INEXACT = (3.0, 3.0)
 THESIS_RULE: dict[str, Any] = {"ambiguity": 0.0, "accept_overlap": 0.0, "min_constraint": 0.0,
                                "recheck_guard": 0.0, "recheck_refine": False,
                                "settle_cycles": False, "keep_margin": 0.0,
-                               "decisive_floor": 0.0}
+                               "decisive_floor": 0.0, "part_merging": False}
 
 #: Comparisons at the chosen parameters (name -> EngineParams overrides).
 VARIANTS: dict[str, dict[str, Any]] = {
     "adaptive": {"adaptive": True},
     "decisive": {"decisive_floor": DEFAULT_DECISIVE_FLOOR},
     "components": {"component_merging": True},
+    "parts": {"part_merging": True},
     "thesis-rule": THESIS_RULE,
     "thesis-rule-adaptive": {**THESIS_RULE, "adaptive": True},
     "features": {"merger": "features"},
@@ -101,9 +102,12 @@ class Config:
         over = known_overrides(VARIANTS.get(self.variant, {}))
         # The thesis's sweep (5.2) is with the fixed threshold, and hval_min is where
         # acceptance starts: "adaptive" and "decisive" (a decisive best under the
-        # threshold is accepted, the project's default since session 6) are variants.
+        # threshold is accepted, the project's default since session 6) are variants,
+        # and so is "parts" (items merged through a pair of their maps, session 7's
+        # default): the thesis attempts items as wholes.
         base = EngineParams(d_max=self.d_max, threshold=self.threshold, hset=self.hset,
-                            merger=self.merger, adaptive=False, decisive_floor=0.0)
+                            merger=self.merger, adaptive=False, decisive_floor=0.0,
+                            part_merging=False)
         return replace(base, **over)
 
 
