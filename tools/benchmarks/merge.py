@@ -207,12 +207,22 @@ def decidable_ceiling(fleet: Any, params: EngineParams) -> tuple[int, dict[str, 
             if verdict.accepted:
                 links.append((a, b))
                 continue
-            reason = verdict.refusal or verdict.note or "under the threshold"
-            if r.score < rule.threshold and not rule.decides_below(r.score):
-                reason = "under the floor"
-            key = reason.split(":")[0].split(" ")[0]
-            why[key] = why.get(key, 0) + 1
+            why[_undecidable(verdict, r.score, rule)] = why.get(_undecidable(verdict, r.score, rule), 0) + 1
     return largest_connected(names, links), why
+
+
+def _undecidable(verdict: Any, score: float, rule: Any) -> str:
+    """Why the rule refuses a truth: ambiguous, thin, degenerate, not decisive (under
+    the threshold, its rival too close by the ratio, or none) or under the floor."""
+    why = verdict.refusal or verdict.note
+    if score < rule.threshold and not rule.decides_below(score):
+        return "under the floor"
+    for word, name in (("ambiguous", "ambiguous"), ("degenerate", "degenerate"),
+                       ("of the smaller map <", "thin"), ("decisive", "not decisive"),
+                       ("no distinct rival", "not decisive")):
+        if word in why:
+            return name
+    return why.split(":")[0] or "refused"
 
 
 def engine_params(args: argparse.Namespace, seed: int) -> EngineParams:
