@@ -129,17 +129,12 @@ def test_the_engine_waits_for_the_junction_then_merges():
 
 def test_component_merging_applies_the_same_test():
     from remmerg.global_merging.engine import Engine, EngineParams
-    from tests.test_engine import SmallOnlyMerger, crop
+    from tests.test_engine import SmallOnlyMerger, deadlocked
 
     # (part_merging off: a merge through the pair B, C alone is judged as that pair
     # is, with the slide search, which finds it pinned: tests/test_engine.py)
-    engine = Engine(EngineParams(merger="small", min_overlap=700, component_merging=True,
-                                 part_merging=False),
-                    SmallOnlyMerger())
-    engine.update_map("A", crop("A", 20, 65), 0)
-    engine.update_map("B", crop("B", 40, 85), 0)
-    engine.iterate()
-    engine.update_map("C", crop("C", 65, 120), 0)  # shares only horizontal walls with B
+    engine = deadlocked(Engine(EngineParams(merger="small", min_overlap=700, component_merging=True,
+                                            part_merging=False), SmallOnlyMerger()))
     events = [e for _ in range(6) for e in engine.iterate()]
     assert engine.summary()["largest"] == 2
     assert any(e.kind == "fail" and (e.merger or "").endswith("+component")

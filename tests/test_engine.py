@@ -363,17 +363,22 @@ def test_a_rejected_proposal_is_released_when_new_data_supports_it(recheck):
         assert engine.summary()["largest"] == 1
 
 
-def test_component_merging_escapes_a_deadlock():
-    # C shares only horizontal walls with B (a degenerate overlap, refused by the
-    # constraint guard: tests/test_constraint.py); here the escape itself is tested.
-    engine = Engine(EngineParams(merger="small", min_overlap=700, component_merging=True,
-                                 min_constraint=0.0),
-                    SmallOnlyMerger())
+def deadlocked(engine: Engine) -> Engine:
+    """A + B merged, then C, which ``SmallOnlyMerger`` cannot place on A + B's render
+    (too large) and which shares only horizontal walls with B."""
     engine.update_map("A", crop("A", 20, 65), 0)
     engine.update_map("B", crop("B", 40, 85), 0)
     engine.iterate()
     assert engine.summary()["largest"] == 2
     engine.update_map("C", crop("C", 65, 120), 0)
+    return engine
+
+
+def test_component_merging_escapes_a_deadlock():
+    # C shares only horizontal walls with B (a degenerate overlap, refused by the
+    # constraint guard: tests/test_constraint.py); here the escape itself is tested.
+    engine = deadlocked(Engine(EngineParams(merger="small", min_overlap=700, component_merging=True,
+                                            min_constraint=0.0), SmallOnlyMerger()))
     accepted = [e for _ in range(6) for e in engine.iterate() if e.kind == "accept"]
     summary = engine.summary()
     assert summary["largest"] == 3
@@ -385,13 +390,9 @@ def test_component_merging_escapes_a_deadlock():
 
 
 def test_without_component_merging_the_deadlock_stays():
-    engine = Engine(EngineParams(merger="small", component_merging=False, part_merging=False,
-                                 min_overlap=700),
-                    SmallOnlyMerger())
-    engine.update_map("A", crop("A", 20, 65), 0)
-    engine.update_map("B", crop("B", 40, 85), 0)
-    engine.iterate()
-    engine.update_map("C", crop("C", 65, 120), 0)
+    engine = deadlocked(Engine(EngineParams(merger="small", component_merging=False,
+                                            part_merging=False, min_overlap=700),
+                               SmallOnlyMerger()))
     for _ in range(6):
         engine.iterate()
     assert engine.summary()["largest"] == 2
@@ -400,13 +401,8 @@ def test_without_component_merging_the_deadlock_stays():
 def test_a_pair_of_maps_merges_their_components_out_of_a_deadlock():
     # The merger gives up on A + B's render, so C cannot join it as an item; the
     # pair B, C alone is a merge the rule accepts, and it carries C to A + B.
-    engine = Engine(EngineParams(merger="small", min_overlap=700, min_constraint=0.0),
-                    SmallOnlyMerger())
-    engine.update_map("A", crop("A", 20, 65), 0)
-    engine.update_map("B", crop("B", 40, 85), 0)
-    engine.iterate()
-    assert engine.summary()["largest"] == 2
-    engine.update_map("C", crop("C", 65, 120), 0)
+    engine = deadlocked(Engine(EngineParams(merger="small", min_overlap=700, min_constraint=0.0),
+                               SmallOnlyMerger()))
     events = [e for _ in range(6) for e in engine.iterate()]
     summary = engine.summary()
     assert summary["largest"] == 3
