@@ -187,3 +187,35 @@ def test_the_re_checks_due_are_planned_for_the_workers_and_change_nothing():
         i = made.index(plan[0])
         assert made[i:i + 2] == plan
     assert {h.merger for h in eng.tree.hypotheses.values()} == {"features"}
+
+
+def test_the_attempts_through_pairs_of_maps_are_planned_and_change_nothing():
+    """In a deadlock the engine tries pairs of maps across its items (parts.py): with
+    workers those attempts are the plan's next requests, and the log is the one an
+    engine without workers writes."""
+    from tests.test_engine import SmallOnlyMerger, deadlocked
+
+    engines = []
+    for rec in (_Recorder(), None):
+        eng = Engine(EngineParams(merger="small", min_overlap=700, min_constraint=0.0),
+                     SmallOnlyMerger())
+        if rec is not None:
+            eng.proposer = rec
+        deadlocked(eng)
+        for _ in range(4):
+            eng.iterate(None)
+        engines.append((eng, rec))
+    (eng, rec), (alone, _) = engines
+    assert rec is not None
+    assert [(e.kind, e.hypothesis, e.score, e.reason) for e in eng.log] == \
+        [(e.kind, e.hypothesis, e.score, e.reason) for e in alone.log]
+    assert any(e.kind == "accept" and "through" in e.reason for e in eng.log)
+    plan: list = []
+    made = 0
+    for kind, what in rec.log:
+        if kind == "plan":
+            plan = list(what)
+        else:
+            made += 1
+            assert plan and what == plan.pop(0)  # the attempt is the plan's next one
+    assert made == sum(1 for e in eng.log if e.kind == "propose") >= 3
