@@ -11,7 +11,10 @@ after each), ``--modes``. Per fleet: the largest hypothesis, the connectivity
 ceilings (largest groups joined through pairs whose true placement overlaps >= 20 %
 / >= 10 % of the smaller map), gross-wrong and near-miss hypotheses of the final
 tree, every merge ever accepted and how many were later deleted, loop-closed
-accepts, and the right candidates the rule refused, by reason.
+accepts, and the right candidates the rule refused, by reason. With ``--decidable``
+also the *decidable ceiling* (:func:`decidable_ceiling`): the largest group through
+pairs whose truth the rule would accept had the search found it, and why the other
+pairs sharing >= 20 % are refused (evidence no rule on the pair can use).
 
 A hypothesis <A, B, T> is incorrect when, at the centroid of B's known cells, T
 and the true transform (from the dataset's truth) differ by more than
