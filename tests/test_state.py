@@ -89,3 +89,12 @@ def test_events_round_trip_and_read_as_one_line():
     assert Event("map", 1, "r1", reason="new map").line() == "[  1] map      r1 : new map"
     with pytest.raises(ValueError, match="unknown event kind"):
         Event("nope", 1)
+
+
+@pytest.mark.parametrize("through", [{"h-1": ["r0"]}, {"h-1": "r0r1"}, {"h-1": [1, 2]},
+                                     ["h-1", "r0", "r1"], {"h-1": ["r0", "r1", "r2"]}])
+def test_a_malformed_pair_a_hypothesis_was_accepted_through_is_refused(through):
+    state = small_engine().to_state()
+    state["through"] = through
+    with pytest.raises(WireFormatError, match="malformed"):
+        unpack_state(msgpack.packb(state), Nothing())

@@ -682,14 +682,20 @@ class Engine:
             alts = [Pending.from_dict(d) for d in state.get("alternatives", [])]
             eng._alternatives = {p.key(): p for p in alts}
             eng._support = {str(k): str(v) for k, v in dict(state.get("support", {})).items()}
-            eng._through = {str(k): (str(v[0]), str(v[1]))
-                            for k, v in dict(state.get("through", {})).items()}
+            eng._through = {str(k): _map_pair(v) for k, v in dict(state.get("through", {})).items()}
             eng.log.extend(Event.from_dict(d) for d in state.get("log", []))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise WireFormatError(f"malformed engine state: {exc!r}") from exc
         if set(eng.tree.maps) != set(eng._versions):
             raise WireFormatError("malformed engine state: tree maps and map versions differ")
         return eng
+
+
+def _map_pair(v: Any) -> tuple[str, str]:
+    """A persisted pair of map ids (``through``): exactly two strings."""
+    if not isinstance(v, (list, tuple)) or len(v) != 2 or not all(isinstance(m, str) for m in v):
+        raise ValueError(f"a pair of map ids, got {v!r}")
+    return str(v[0]), str(v[1])
 
 
 def events_text(events: Iterable[Event]) -> str:
