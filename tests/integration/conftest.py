@@ -80,7 +80,10 @@ class Proc:
     def alive(self) -> bool:
         return self.p is not None and self.p.poll() is None
 
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int | None:
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int | None:
+        # More than Zenoh's own session-close timeout (10 s): on a loaded host
+        # session.close() can take all of it before the node logs the timeout and
+        # exits 0 (eclipse-zenoh/zenoh#2675); a kill at 10 s would race it.
         if self.p is None:
             return None
         if self.p.poll() is None:
