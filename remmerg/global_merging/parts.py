@@ -62,11 +62,11 @@ class PartHost(ComponentHost, Protocol):
     def _keep_alternatives(self, left: str, right: str, verdict: Verdict) -> None: ...
 
 
-def part_order(eng: ComponentHost) -> list[tuple[str, str, str, str, str]]:
-    """(p, q, X, Y, signature) of every pair of local maps ``p`` in top-level ``X``
-    and ``q`` in top-level ``Y`` (at least one a component) not yet attempted on the
-    two maps' current versions, least attempted first (seeded tie-breaks): the
-    order in which :func:`next_part` takes them, an attempt recording its own pair only."""
+def _untried(eng: ComponentHost) -> list[tuple[tuple[int, int], str, str, str, str, str]]:
+    """(key, p, q, X, Y, signature) of every pair of local maps ``p`` in top-level
+    ``X`` and ``q`` in top-level ``Y`` (at least one a component) not yet attempted
+    on the two maps' current versions; ``key`` orders them least attempted first
+    (seeded tie-breaks)."""
     top = eng._top()
     keyed = []
     for i, x in enumerate(top):
@@ -80,14 +80,20 @@ def part_order(eng: ComponentHost) -> list[tuple[str, str, str, str, str]]:
                         continue
                     key = (eng.history.count(p, q), tiebreak(eng.params.seed, eng.iteration, p, q))
                     keyed.append((key, p, q, x, y, sig))
-    keyed.sort(key=lambda k: k[0])
-    return [k[1:] for k in keyed]
+    return keyed
+
+
+def part_order(eng: ComponentHost) -> list[tuple[str, str, str, str, str]]:
+    """(p, q, X, Y, signature) of the untried pairs of maps across items, in the
+    order :func:`next_part` takes them (an attempt records its own pair only)."""
+    return [k[1:] for k in sorted(_untried(eng), key=lambda k: k[0])]
 
 
 def next_part(eng: ComponentHost) -> tuple[str, str, str, str, str] | None:
-    """The next pair of maps :func:`attempt_part` tries (:func:`part_order`), or None."""
-    order = part_order(eng)
-    return order[0] if order else None
+    """The next pair of maps :func:`attempt_part` tries (the first of
+    :func:`part_order`), or None."""
+    keyed = _untried(eng)
+    return min(keyed, key=lambda k: k[0])[1:] if keyed else None
 
 
 def attempt_part(eng: PartHost, p: str, q: str, x: str, y: str, sig: str,

@@ -161,17 +161,27 @@ def fleet_for(world: str, robots: int, seed: int, duration: float, stages: int,
     return fleet
 
 
+def true_overlaps(fleet: Any, params: EngineParams) -> list[tuple[str, str, Any, Rigid2D, float]]:
+    """(a, b, evaluator, true transform of b in a, overlap share) of every pair of
+    the fleet's final maps: the shared cells at the truth over the smaller map's known cells."""
+    names = sorted(fleet.maps)
+    opts = params.merge_options()
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            ga, gb = fleet.maps[a], fleet.maps[b]
+            ev = opts.evaluator(ga, gb)
+            truth = fleet.truth[a].inverse() @ fleet.truth[b]
+            share = ev.evaluate(truth).overlap_cells / max(1, min(ga.known_count(), gb.known_count()))
+            out.append((a, b, ev, truth, share))
+    return out
+
+
 def ceilings(fleet: Any, params: EngineParams) -> tuple[int, int]:
     """Largest groups reachable through pairs whose true placement overlaps at least
     20 % and at least 10 % of the smaller map's known cells (the connectivity ceiling)."""
     names = sorted(fleet.maps)
-    opts = params.merge_options()
-    shares = {}
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            ga, gb = fleet.maps[a], fleet.maps[b]
-            r = opts.evaluator(ga, gb).evaluate(fleet.truth[a].inverse() @ fleet.truth[b])
-            shares[a, b] = r.overlap_cells / max(1, min(ga.known_count(), gb.known_count()))
+    shares = {(a, b): share for a, b, _, _, share in true_overlaps(fleet, params)}
     return tuple(largest_connected(names, [p for p, f in shares.items() if f >= lim])
                  for lim in (0.2, 0.1))  # type: ignore[return-value]
 
@@ -195,22 +205,19 @@ def decidable_ceiling(fleet: Any, params: EngineParams) -> tuple[int, dict[str, 
     opts, rule = params.merge_options(), params.accept_rule(params.threshold)
     merger = get_merger(params.merger)
     links, why = [], {}
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            ga, gb = fleet.maps[a], fleet.maps[b]
-            ev = opts.evaluator(ga, gb)
-            truth = fleet.truth[a].inverse() @ fleet.truth[b]
-            r = ev.evaluate(truth)
-            if r.overlap_cells < 0.2 * max(1, min(ga.known_count(), gb.known_count())):
-                continue
-            t, r = refine(ev.evaluate, truth, max(ga.resolution, gb.resolution))
-            found = merger.propose(ga, gb, (), opts)
-            res = MergeResult((Candidate.scored(t, r, "oracle"), *found.candidates), merger="oracle")
-            verdict = judge(ga, gb, res, rule, options=opts, evaluate=ev.evaluate)
-            if verdict.accepted:
-                links.append((a, b))
-                continue
-            why[_undecidable(verdict, r.score, rule)] = why.get(_undecidable(verdict, r.score, rule), 0) + 1
+    for a, b, ev, truth, share in true_overlaps(fleet, params):
+        if share < 0.2:
+            continue
+        ga, gb = fleet.maps[a], fleet.maps[b]
+        t, r = refine(ev.evaluate, truth, max(ga.resolution, gb.resolution))
+        found = merger.propose(ga, gb, (), opts)
+        res = MergeResult((Candidate.scored(t, r, "oracle"), *found.candidates), merger="oracle")
+        verdict = judge(ga, gb, res, rule, options=opts, evaluate=ev.evaluate)
+        if verdict.accepted:
+            links.append((a, b))
+            continue
+        reason = _undecidable(verdict, r.score, rule)
+        why[reason] = why.get(reason, 0) + 1
     return largest_connected(names, links), why
 
 
