@@ -287,3 +287,71 @@ def test_the_engine_keeps_a_decisive_merge_at_the_floor_while_it_stays_decisive(
     engine.iterate()
     assert not engine.tree.hypotheses
     assert any(e.kind == "delete" for e in engine.log)
+
+
+@pytest.mark.parametrize("floor", [AcceptRule().decisive_floor, 0.0])
+def test_a_merge_fallen_under_the_threshold_holds_while_the_rule_would_accept_it(floor):
+    from tests.test_rivals import merge_once
+
+    a, b, res = drifted(6, 60, 6)
+    assert res.best is not None
+    engine = merge_once(a, drifted(6, 60, 0)[1], res.best.transform, rival_mergers=(),
+                        decisive_floor=floor)
+    (h,) = engine.tree.hypotheses.values()
+    assert h.score >= 0.95 and h.threshold == 0.95
+    # B's map bends with its odometry: the merge falls under the threshold (a
+    # retune cannot lift it), where the rule would still accept it fresh.
+    engine.update_map("B", b, 1)
+    engine.iterate()
+    if floor:
+        (kept,) = engine.tree.hypotheses.values()
+        assert kept.id == h.id and 0.85 <= kept.score < 0.95 and kept.threshold == floor
+        assert any(e.kind == "evaluate" and "decisive under the threshold" in e.reason
+                   for e in engine.log)
+        fresh = judge(a, b, one(a, b, kept.transform), AcceptRule(rival_mergers=()))
+        assert fresh.accepted and fresh.threshold == floor
+    else:  # the threshold alone decides, as before
+        assert not engine.tree.hypotheses
+        assert any(e.kind == "delete" and "< threshold" in e.reason for e in engine.log)
+
+
+@pytest.mark.parametrize("release", [True, False])
+def test_a_merge_fallen_under_the_threshold_with_a_close_rival_is_deleted(release):
+    from tests.test_rivals import merge_once
+
+    a, b, res = drifted(5, 40, 6)
+    assert res.best is not None
+    clean = drifted(5, 40, 0)[1]
+    engine = merge_once(a, clean, res.best.transform, rival_mergers=(), release_decayed=release)
+    (h,) = engine.tree.hypotheses.values()
+    engine.update_map("B", b, 1)
+    engine.iterate()
+    (gone,) = [e for e in engine.log if e.kind == "delete"]
+    assert 0.85 <= gone.score < 0.95 and not engine.tree.hypotheses
+    # ... as the rule refuses that placement of the pair fresh: not decisive.
+    fresh = judge(a, b, one(a, b, gone.transform), AcceptRule(rival_mergers=()))
+    assert not fresh.accepted and "not decisive" in fresh.reason
+    # Still over the floor, it is not contradicted: a proposal entry, released
+    # once B's map fits again (here: straightened by a loop closure of its robot).
+    kinds = [e.kind for e in engine.rejected.for_pair("A", "B")]
+    assert kinds == (["proposal"] if release else ["deleted"])
+    engine.update_map("B", clean, 2)
+    events = list(engine.iterate())
+    if release:
+        assert [e.kind for e in events if e.kind in ("release", "accept")] == ["release", "accept"]
+        assert len(engine.tree.hypotheses) == 1
+    else:  # the thesis's rule: a deleted placement is never proposed again
+        assert not engine.tree.hypotheses
+
+
+def test_a_merge_fallen_under_the_floor_leaves_a_deleted_entry():
+    from tests.test_rivals import merge_once
+
+    a, b, res = drifted(6, 60, 0)
+    assert res.best is not None
+    engine = merge_once(a, b, res.best.transform, rival_mergers=())
+    engine.update_map("B", drifted(6, 15, 15, first=0)[1], 1)  # bent far: under the floor
+    engine.iterate()
+    (gone,) = [e for e in engine.log if e.kind == "delete"]
+    assert gone.score < 0.85
+    assert [e.kind for e in engine.rejected.for_pair("A", "B")] == ["deleted"]

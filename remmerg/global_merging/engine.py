@@ -299,8 +299,23 @@ class Engine:
                     continue
                 emit(self._event("evaluate", reason="holds on new map data", **kw))
                 continue
+            if not (should_stop is not None and should_stop()) and self._still_decisive(h, r):
+                kw.update(threshold=h.threshold)
+                emit(self._event("evaluate", reason="holds on new map data: decisive under "
+                                 "the threshold", **kw))
+                continue
             why = f"score {r.score:.3f} < threshold {h.threshold:.3f} on new map data"
-            self._delete(hid, why + (f" ({r.reason})" if r.reason else ""), emit)
+            why += f" ({r.reason})" if r.reason else ""
+            if self.params.release_decayed and hid not in self._support and \
+                    0.0 < self.params.decisive_floor <= r.score:
+                # Under the bar but still fitting: not contradicted. A right merge of
+                # noisy maps wobbles around the threshold as they grow; a deleted
+                # entry would bar its placement for good. (A loop-closed one had the
+                # loop as its evidence, which the new data undid.)
+                self._delete(hid, why + "; still over the decisive floor: kept as a proposal",
+                             emit, kind=PROPOSAL)
+                continue
+            self._delete(hid, why, emit)
 
     def _plan_rechecks(self) -> dict[str, tuple[OccupancyGrid, OccupancyGrid, Rigid2D, EvalResult]]:
         """Score every hypothesis whose maps changed, on the current renders, and
@@ -388,6 +403,32 @@ class Engine:
             self._judged.setdefault(h.id, known)
             return ""
         self._judged[h.id] = known
+        return self._judge_again(h, r)[0]
+
+    def _still_decisive(self, h: Hypothesis, r: EvalResult) -> bool:
+        """Whether ``h``, fallen under its threshold on new map data to ``r``, still
+        passes the acceptance rule as a decisive best under the threshold (thesis
+        threshold for a merge of its size; docs/merge.md point 6): the rule that
+        would accept it now keeps it. It then holds the rule's floor as its threshold
+        and, like every decisive hypothesis, must stay decisive when re-judged."""
+        thr = self.params.threshold_for(self.tree.size(h.left) + self.tree.size(h.right))
+        if not self.params.hold_decisive or h.id in self._support or h.id in self._through \
+                or not self.params.accept_rule(thr).decides_below(r.score):
+            return False
+        r = self._evaluator(h.left, h.right).evaluate(h.transform)  # a retune may have moved off it
+        if not self.params.accept_rule(thr).decides_below(r.score):
+            return False
+        refusal, verdict = self._judge_again(h, r)
+        if refusal or not verdict.accepted:
+            return False
+        h.score, h.threshold = r.score, min(h.threshold, verdict.threshold)
+        self._judged[h.id] = self._known(h)
+        return True
+
+    def _judge_again(self, h: Hypothesis, r: EvalResult) -> tuple[str, Verdict]:
+        """``h``, scoring ``r`` on its items' current renders, judged by the
+        acceptance rule on the current maps (a fresh local merge of the pair it is
+        judged on beside its own placement): (refusal or "", the verdict)."""
         left, right, t = self._judged_pair(h)
         a, b, rejected = self._recheck_inputs(h)
         fresh = self.proposer.propose(self.merger, a, b, rejected, self._options)
@@ -407,8 +448,8 @@ class Engine:
                         extra=self._doubted(left, right, min(h.threshold, thr) - rule.ambiguity,
                                             fresh.skipped))
         if mine.score < rule.threshold and not verdict.accepted:
-            return verdict.note or "no longer decisive"
-        return verdict.refusal if verdict.refusal.startswith("ambiguous") else ""
+            return verdict.note or "no longer decisive", verdict
+        return (verdict.refusal if verdict.refusal.startswith("ambiguous") else ""), verdict
 
     def _delete(self, hid: str, reason: str, emit: Callable[[Event], None],
                 kind: str = DELETED) -> None:

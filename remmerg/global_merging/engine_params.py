@@ -71,6 +71,14 @@ class EngineParams:
 
     With ``recheck_refine`` a hypothesis that falls under its threshold is
     hill-climbed a few cells before it is deleted (False: the thesis's rule).
+    With ``release_decayed`` (default on; not in the thesis) one deleted so while
+    it still scores at least ``decisive_floor`` -- under the bar, but still
+    fitting -- leaves a *proposal* entry: re-scored on newer maps and released once
+    it passes again, like a failed proposal; under the floor, a *deleted* one
+    (evidence against it), as in the thesis. With ``hold_decisive`` (default on) a
+    hypothesis fallen under its threshold is first judged by the acceptance rule as
+    a best under the threshold: if it is decisive (:mod:`remmerg.local_merging.acceptance`)
+    it holds, with the floor as its threshold, as the same merge accepted now would.
     With ``recheck_guard`` > 0, a hypothesis that still passes is judged again by
     the acceptance rule -- against a fresh proposal of its merger and the probes --
     each time its two maps together have grown by that share of known cells since
@@ -98,6 +106,8 @@ class EngineParams:
     keep_margin: float = 0.0
     recheck_rejected: bool = True
     recheck_refine: bool = True
+    release_decayed: bool = True
+    hold_decisive: bool = True
     recheck_guard: float = 0.05
     max_rejected_per_pair: int = 16
     ambiguity: float = 0.05
