@@ -81,10 +81,15 @@ class Split:
                                         "--status", str(self.tmp / f"{name}.status.json"), *self.z(half)))
 
     def merger(self, name: str, half: str, *extra: str) -> Proc:
+        # Every jump of a robot's frame must leave a *deleted* entry, the evidence
+        # these tests carry across the partition: on these small maps a jumped
+        # placement can still score over the decisive floor, and would leave a
+        # proposal entry (release_decayed, tested in tests/test_acceptance.py).
         return self.start(name, remmerg(
             "merger", "--id", name, "--state", str(self.tmp / f"{name}.state"),
             "--status", str(self.tmp / f"{name}.status.json"), "--t-max", "0.5",
-            "--discover", "0.5", "--idle", "2", *extra, *self.z(half)))
+            "--discover", "0.5", "--idle", "2", "--param", "release_decayed=false",
+            *extra, *self.z(half)))
 
     def watcher(self, half: str) -> Proc:
         return self.start(f"watch-{half}", [
