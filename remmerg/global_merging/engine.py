@@ -286,6 +286,9 @@ class Engine:
                 r = evaluator.evaluate(h.transform)
             if r.score < h.threshold - self.params.keep_margin and self.params.recheck_refine:
                 r = self._retune(h, evaluator or self._evaluator(h.left, h.right))
+            if r.score < h.threshold - self.params.keep_margin and self._may_hold(h, r) and \
+                    should_stop is not None and should_stop():
+                continue  # judging it costs a local merge: due again next iteration
             h.score, h.versions = r.score, versions
             kw = dict(left=h.left, right=h.right, hypothesis=hid, transform=h.transform,
                       score=r.score, threshold=h.threshold, merger=h.merger)
@@ -299,7 +302,7 @@ class Engine:
                     continue
                 emit(self._event("evaluate", reason="holds on new map data", **kw))
                 continue
-            if not (should_stop is not None and should_stop()) and self._still_decisive(h, r):
+            if self._may_hold(h, r) and self._still_decisive(h, r):
                 kw.update(threshold=h.threshold)
                 emit(self._event("evaluate", reason="holds on new map data: decisive under "
                                  "the threshold", **kw))
@@ -411,12 +414,8 @@ class Engine:
         threshold for a merge of its size; docs/merge.md point 6): the rule that
         would accept it now keeps it. It then holds the rule's floor as its threshold
         and, like every decisive hypothesis, must stay decisive when re-judged."""
-        thr = self.params.threshold_for(self.tree.size(h.left) + self.tree.size(h.right))
-        if not self.params.hold_decisive or h.id in self._support or h.id in self._through \
-                or not self.params.accept_rule(thr).decides_below(r.score):
-            return False
         r = self._evaluator(h.left, h.right).evaluate(h.transform)  # a retune may have moved off it
-        if not self.params.accept_rule(thr).decides_below(r.score):
+        if not self._may_hold(h, r):
             return False
         refusal, verdict = self._judge_again(h, r)
         if refusal or not verdict.accepted:
@@ -424,6 +423,14 @@ class Engine:
         h.score, h.threshold = r.score, min(h.threshold, verdict.threshold)
         self._judged[h.id] = self._known(h)
         return True
+
+    def _may_hold(self, h: Hypothesis, r: EvalResult) -> bool:
+        """Whether ``h``, fallen to ``r`` under its threshold, is judged by the rule
+        as a decisive best before it is deleted (:meth:`_still_decisive`)."""
+        thr = self.params.threshold_for(self.tree.size(h.left) + self.tree.size(h.right))
+        return (self.params.hold_decisive and h.id not in self._support
+                and h.id not in self._through
+                and self.params.accept_rule(thr).decides_below(r.score))
 
     def _judge_again(self, h: Hypothesis, r: EvalResult) -> tuple[str, Verdict]:
         """``h``, scoring ``r`` on its items' current renders, judged by the
