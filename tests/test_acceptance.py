@@ -355,3 +355,22 @@ def test_a_merge_fallen_under_the_floor_leaves_a_deleted_entry():
     (gone,) = [e for e in engine.log if e.kind == "delete"]
     assert gone.score < 0.85
     assert [e.kind for e in engine.rejected.for_pair("A", "B")] == ["deleted"]
+
+
+def test_a_fallen_merge_is_judged_when_time_allows_not_deleted_for_want_of_it():
+    from tests.test_rivals import merge_once
+
+    a, b, res = drifted(6, 60, 6)
+    assert res.best is not None
+    engine = merge_once(a, drifted(6, 60, 0)[1], res.best.transform, rival_mergers=())
+    (h,) = engine.tree.hypotheses.values()
+    engine.update_map("B", b, 1)
+    # The caller wants the iteration over: judging the fallen merge costs a local
+    # merge, so it waits (neither deleted nor held yet) ...
+    engine.iterate(should_stop=lambda: True)
+    assert h.id in engine.tree.hypotheses and h.threshold == 0.95
+    assert not any(e.kind == "delete" for e in engine.log)
+    # ... and is judged in the next iteration, as without a budget.
+    engine.iterate()
+    (kept,) = engine.tree.hypotheses.values()
+    assert kept.id == h.id and kept.threshold == AcceptRule().decisive_floor
