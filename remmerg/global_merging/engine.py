@@ -303,7 +303,7 @@ class Engine:
                 emit(self._event("evaluate", reason="holds on new map data", **kw))
                 continue
             if self._may_hold(h, r) and self._still_decisive(h, r):
-                kw.update(threshold=h.threshold)
+                kw.update(threshold=h.threshold, score=h.score)
                 emit(self._event("evaluate", reason="holds on new map data: decisive under "
                                  "the threshold", **kw))
                 continue
