@@ -302,7 +302,7 @@ class Engine:
                     continue
                 emit(self._event("evaluate", reason="holds on new map data", **kw))
                 continue
-            if self._may_hold(h, r) and self._still_decisive(h, r):
+            if self._still_decisive(h, r):
                 kw.update(threshold=h.threshold, score=h.score)
                 emit(self._event("evaluate", reason="holds on new map data: decisive under "
                                  "the threshold", **kw))
@@ -414,6 +414,8 @@ class Engine:
         threshold for a merge of its size; docs/merge.md point 6): the rule that
         would accept it now keeps it. It then holds the rule's floor as its threshold
         and, like every decisive hypothesis, must stay decisive when re-judged."""
+        if not self._may_hold(h, r):
+            return False
         r = self._evaluator(h.left, h.right).evaluate(h.transform)  # a retune may have moved off it
         if not self._may_hold(h, r):
             return False
