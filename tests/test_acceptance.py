@@ -7,7 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from remmerg.local_merging.acceptance import AcceptRule, Verdict, best_rival, guard, judge
+from remmerg.local_merging.acceptance import (
+    AcceptRule,
+    Verdict,
+    best_rival,
+    guard,
+    judge,
+    shared_walls,
+)
 from remmerg.local_merging.local_merger import Candidate, MergeOptions, MergeResult
 from remmerg.local_merging.rivals import half_turn
 from remmerg.maps.grid import FREE, OCCUPIED, OccupancyGrid
@@ -374,3 +381,66 @@ def test_a_fallen_merge_is_judged_when_time_allows_not_deleted_for_want_of_it():
     engine.iterate()
     (kept,) = engine.tree.hypotheses.values()
     assert kept.id == h.id and kept.threshold == AcceptRule().decisive_floor
+
+
+# -- session 9: how much evidence a score rests on (issue 13) ---------------------------
+def room_with_a_stub() -> tuple[OccupancyGrid, OccupancyGrid]:
+    """A hall (A) and a view of its middle (B) whose only wall is a 1 m stub."""
+    w = np.full((60, 120), FREE, np.int8)
+    w[0, :] = w[-1, :] = OCCUPIED
+    w[:, 0] = w[:, -1] = OCCUPIED
+    w[30, 55:65] = OCCUPIED  # 10 cells of 0.1 m
+    a = OccupancyGrid.from_states(w, RES, Rigid2D(0.0, 0.0, 0.0))
+    b = OccupancyGrid.from_states(np.ascontiguousarray(w[22:38, 50:70]), RES,
+                                  Rigid2D(50 * RES, 22 * RES, 0.0))
+    return a, b
+
+
+def test_a_perfect_fit_on_a_metre_of_wall_is_refused():
+    a, b = room_with_a_stub()
+    res = one(a, b, Rigid2D.identity())
+    assert res.best is not None and res.best.score > 0.99
+    rule = AcceptRule(probe_rivals=False, rival_mergers=(), min_constraint=0.0)
+    v = judge(a, b, res, rule)
+    assert not v.accepted and "walls shared 1.0 m < 2 m" in v.refusal
+    assert judge(a, b, res, AcceptRule(probe_rivals=False, rival_mergers=(), min_constraint=0.0,
+                                       min_shared_walls=0.5)).accepted
+    assert judge(a, b, res, AcceptRule.thesis()).accepted  # the bare threshold takes it
+
+
+def test_shared_walls_are_metres_of_wall_whatever_the_resolutions():
+    w = symmetric_room()
+    a, fine = window(w, 0, 80), window(w, 0, 80, frame_x=3.0)
+    coarse = OccupancyGrid.from_states(np.ascontiguousarray(fine.states()[::2, ::2]), 2 * RES,
+                                       fine.origin)
+    t = Rigid2D(3.0, 0.0, 0.0)
+    opts = MergeOptions()
+    m_fine = shared_walls(opts.evaluator(a, fine).evaluate(t), a.resolution, fine.resolution)
+    m_coarse = shared_walls(opts.evaluator(a, coarse).evaluate(t), a.resolution,
+                            coarse.resolution)
+    # every occupied cell, at 0.1 m a cell: the room's outline (25.6 m) and its two
+    # filled blocks (21.6 m: a filled obstacle counts as its cells of wall)
+    assert m_fine == pytest.approx(np.count_nonzero(w == OCCUPIED) * RES)
+    assert m_coarse == pytest.approx(m_fine, rel=0.25)
+
+
+def test_evalim_reports_the_cells_behind_each_similarity():
+    w = asymmetric_room()
+    a = window(w, 0, 80)
+    r = MergeOptions().evaluator(a, a).evaluate(Rigid2D.identity())
+    occ, free = int(np.count_nonzero(a.states() == OCCUPIED)), int(np.count_nonzero(a.states() == FREE))
+    assert r.compared == (occ, occ, free, free)
+
+
+@pytest.mark.parametrize("walls, merged", [(2.0, False), (0.0, True)])
+def test_the_engine_waits_for_walls_to_rest_a_merge_on(walls, merged):
+    from tests.test_rivals import merge_once
+
+    a, b = room_with_a_stub()
+    eng = merge_once(a, b, Rigid2D.identity(), min_constraint=0.0, probe_rivals=False,
+                     rival_mergers=(), min_shared_walls=walls)
+    assert bool(eng.tree.hypotheses) == merged
+    if not merged:  # refused for now, not rejected: tried again when the maps grow
+        fail = [e for e in eng.log if e.kind == "fail"]
+        assert fail and "walls shared 1.0 m < 2 m" in fail[-1].reason
+        assert not eng.rejected.transforms_for("A", "B")

@@ -85,6 +85,13 @@ def test_guard_flags_are_checked(pair, capsys, flag):
     assert "must lie in [0, 1]" in capsys.readouterr().err
 
 
+def test_a_negative_wall_length_is_refused_in_one_line(pair, capsys):
+    _, _, pa, pb = pair
+    assert cmd_pair.main([str(pa), str(pb), "--min-shared-walls", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert "--min-shared-walls must be >= 0 metres" in err and len(err.strip().splitlines()) == 1
+
+
 def test_no_match_is_null_best(tmp_map, capsys):
     a = plan_map(OFFICE)
     pa = tmp_map(a.states(), "a", origin=(a.origin.x, a.origin.y, 0.0))

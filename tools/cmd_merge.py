@@ -211,7 +211,8 @@ def parse_config(argv: list[str] | None) -> MergeConfig:
                           merger=merger, seed=a.seed, ambiguity=a.ambiguity,
                           accept_overlap=a.accept_overlap, min_constraint=a.min_constraint,
                           recheck_guard=a.recheck_guard, ambiguity_ratio=a.ambiguity_ratio,
-                          decisive_floor=a.decisive_floor)
+                          decisive_floor=a.decisive_floor,
+                          min_shared_walls=a.min_shared_walls)
     return MergeConfig(robots, a.steps, params, a.out, a.log, a.json, a.quiet)
 
 

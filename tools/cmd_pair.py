@@ -6,8 +6,10 @@ first. The best is accepted when its score reaches ``--threshold`` and the
 project's acceptance guards (:mod:`remmerg.acceptance`, the same rule as the
 engine's) do not refuse it: no distinct placement scoring within ``--ambiguity``
 of it, an overlap of at least ``--accept-overlap`` of the smaller map, shared
-walls that pin the placement in every direction (``--min-constraint``).
-``--ambiguity 0 --accept-overlap 0 --min-constraint 0`` is the thesis's bare threshold.
+walls that pin the placement in every direction (``--min-constraint``), and at
+least ``--min-shared-walls`` metres of wall to rest on. ``--ambiguity 0
+--accept-overlap 0 --min-constraint 0 --min-shared-walls 0`` is the thesis's bare
+threshold.
 """
 
 from __future__ import annotations
@@ -72,12 +74,14 @@ class PairConfig:
     min_constraint: float = AcceptRule().min_constraint
     ambiguity_ratio: float = AcceptRule().ambiguity_ratio
     decisive_floor: float = AcceptRule().decisive_floor
+    min_shared_walls: float = AcceptRule().min_shared_walls
 
     def rule(self) -> AcceptRule:
         return AcceptRule(threshold=self.threshold, ambiguity=self.ambiguity,
                           accept_overlap=self.accept_overlap, min_constraint=self.min_constraint,
                           ambiguity_ratio=self.ambiguity_ratio,
-                          decisive_floor=self.decisive_floor)
+                          decisive_floor=self.decisive_floor,
+                          min_shared_walls=self.min_shared_walls)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,9 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
             "acceptance guard refuses it: a distinct placement (other candidates, the\n"
             "half-turn, shifts by the map's repeat period) scoring within AMBIGUITY of\n"
             "it, an overlap below ACCEPT_OVERLAP of the smaller map, or shared walls\n"
-            "that all run one way (a corridor: constraint below MIN_CONSTRAINT). This\n"
-            "is the engine's rule; --ambiguity 0 --accept-overlap 0 --min-constraint 0\n"
-            "is the thesis's bare threshold.\n\n"
+            "that all run one way (a corridor: constraint below MIN_CONSTRAINT), or\n"
+            "less than MIN_SHARED_WALLS metres of wall to rest on. This is the engine's\n"
+            "rule; --ambiguity 0 --accept-overlap 0 --min-constraint 0\n"
+            "--min-shared-walls 0 is the thesis's bare threshold.\n\n"
             "Mergers: hough (Carpin's Hough spectrum, the thesis's), the others the\n"
             "project has, and auto (every merger's candidates pooled, EvaLIM decides)."),
         epilog=(
@@ -140,7 +145,7 @@ def parse_config(argv: list[str] | None) -> PairConfig:
         raise UsageError(f"unknown merger {merger!r}; available: {', '.join(available_mergers())}")
     return PairConfig(a.map_a, a.map_b, a.hset, a.dmax, a.threshold, merger, a.time_budget,
                       a.json, a.quiet, a.ambiguity, a.accept_overlap, a.min_constraint,
-                      a.ambiguity_ratio, a.decisive_floor)
+                      a.ambiguity_ratio, a.decisive_floor, a.min_shared_walls)
 
 
 def run(config: PairConfig) -> tuple[MergeResult, Verdict]:

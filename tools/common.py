@@ -48,7 +48,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def add_guard_options(p: argparse.ArgumentParser) -> None:
     """``--ambiguity``, ``--accept-overlap``, ``--min-constraint``,
-    ``--ambiguity-ratio`` and ``--decisive-floor``: the guards of
+    ``--min-shared-walls``, ``--ambiguity-ratio`` and ``--decisive-floor``: the guards of
     the acceptance rule (:class:`remmerg.local_merging.acceptance.AcceptRule`), shared by ``pair``
     and ``merge``."""
     from remmerg.local_merging.acceptance import AcceptRule
@@ -64,6 +64,10 @@ def add_guard_options(p: argparse.ArgumentParser) -> None:
                    help="refuse a placement whose shared walls pin it in one direction only: "
                         "the weaker direction's share of the wall evidence below C (a stretch "
                         f"of corridor; default {rule.min_constraint}; 0: the thesis's rule)")
+    p.add_argument("--min-shared-walls", type=float, default=rule.min_shared_walls, metavar="M",
+                   help="refuse a placement that rests on less than M metres of wall (the mean "
+                        "of both maps' walls on the other's known cells): a metre of wall fits "
+                        f"in many places (default {rule.min_shared_walls}; 0: the thesis's rule)")
     p.add_argument("--ambiguity-ratio", type=float, default=rule.ambiguity_ratio, metavar="R",
                    help="a rival within the --ambiguity margin is still not ambiguous when it "
                         "leaves R times the best's disagreement (1 - score) unexplained "
@@ -83,6 +87,8 @@ def check_guard_options(a: argparse.Namespace) -> None:
             raise UsageError(f"{flag} must lie in [0, 1], got {v}")
     if not (math.isfinite(a.ambiguity_ratio) and a.ambiguity_ratio >= 0.0):
         raise UsageError(f"--ambiguity-ratio must be >= 0, got {a.ambiguity_ratio}")
+    if not (math.isfinite(a.min_shared_walls) and a.min_shared_walls >= 0.0):
+        raise UsageError(f"--min-shared-walls must be >= 0 metres, got {a.min_shared_walls}")
 
 
 def shared_maps() -> Path:

@@ -66,7 +66,8 @@ THESIS_RULE: dict[str, Any] = {"ambiguity": 0.0, "accept_overlap": 0.0, "min_con
                                "recheck_guard": 0.0, "recheck_refine": False,
                                "settle_cycles": False, "keep_margin": 0.0,
                                "decisive_floor": 0.0, "part_merging": False,
-                               "release_decayed": False, "hold_decisive": False}
+                               "release_decayed": False, "hold_decisive": False,
+                               "min_shared_walls": 0.0}
 
 #: Comparisons at the chosen parameters (name -> EngineParams overrides).
 VARIANTS: dict[str, dict[str, Any]] = {

@@ -9,7 +9,12 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from ..local_merging.acceptance import DEFAULT_AMBIGUITY_RATIO, DEFAULT_DECISIVE_FLOOR, AcceptRule
+from ..local_merging.acceptance import (
+    DEFAULT_AMBIGUITY_RATIO,
+    DEFAULT_DECISIVE_FLOOR,
+    DEFAULT_MIN_SHARED_WALLS,
+    AcceptRule,
+)
 from ..local_merging.constraint import DEFAULT_MIN_CONSTRAINT
 from ..local_merging.evalim import (
     DEFAULT_D_MAX,
@@ -121,6 +126,7 @@ class EngineParams:
     min_constraint: float = DEFAULT_MIN_CONSTRAINT
     ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO
     decisive_floor: float = DEFAULT_DECISIVE_FLOOR
+    min_shared_walls: float = DEFAULT_MIN_SHARED_WALLS
     slide_search: bool = True
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
@@ -162,6 +168,7 @@ class EngineParams:
                           min_constraint=self.min_constraint,
                           ambiguity_ratio=self.ambiguity_ratio,
                           decisive_floor=self.decisive_floor,
+                          min_shared_walls=self.min_shared_walls,
                           slide_search=self.slide_search,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 

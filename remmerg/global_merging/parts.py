@@ -36,7 +36,7 @@ import math
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from ..local_merging.acceptance import Verdict, best_rival, guard
+from ..local_merging.acceptance import Verdict, best_rival, guard, shared_walls
 from ..local_merging.local_merger import MergeResult
 from ..maps.transform import Rigid2D
 from .component_host import ComponentHost
@@ -130,7 +130,9 @@ def attempt_part(eng: PartHost, p: str, q: str, x: str, y: str, sig: str,
     if rule.ambiguity > 0:
         dist, angle = rule.rival_cells * eng._cell(left), math.radians(rule.rival_degrees)
         held = [(o, s) for o, s, _ in eng._doubted(left, right, r.score - rule.ambiguity)]
-        _, refusal = guard(r.score, best_rival(held, t, dist=dist, angle=angle), None, rule)
+        walls = shared_walls(r, eng.render(left).resolution, eng.render(right).resolution)
+        _, refusal = guard(r.score, best_rival(held, t, dist=dist, angle=angle), None, rule,
+                           walls=walls)
         if refusal:
             emit(eng._event("fail", left=left, right=right, transform=t, score=r.score,
                              threshold=floor, merger=best.merger,

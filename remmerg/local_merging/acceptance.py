@@ -57,9 +57,8 @@ from .local_merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merg
 from .refinement import refine
 from .rivals import probe_rival
 
-__all__ = ["AcceptRule", "MAX_ALTERNATIVES", "Verdict", "best_rival", "distinct_alternatives",
-           "guard", "judge", "known_area", "pinned", "probe_rival_placement", "probe_score",
-           "slide_rival"]
+__all__ = ["AcceptRule", "MAX_ALTERNATIVES", "Verdict", "best_rival", "distinct_alternatives", "guard", "judge", "known_area", "pinned",
+           "probe_rival_placement", "probe_score", "shared_walls", "slide_rival"]
 
 
 #: ``AcceptRule.ambiguity_ratio``: a rival must leave less than 3 times the
@@ -70,6 +69,13 @@ DEFAULT_AMBIGUITY_RATIO = 3.0
 #: The least disagreement ``1 - score`` a ratio is taken of: at a score of 1.0
 #: every rival would otherwise be infinitely worse.
 DISAGREEMENT_FLOOR = 0.005
+#: ``AcceptRule.min_shared_walls``: the least wall (metres, the mean of both maps'
+#: walls that land on the other's known cells) a placement must rest on. A score
+#: of 1.000 on a metre of wall is a fit anywhere a room has a metre of wall like it:
+#: 7 of the 13 gross-wrong accepts on the dev fleets (all but one later deleted)
+#: rested on 0.1-1.6 m, 2 of 585 right ones (both on early staged maps, merged a
+#: stage later) on 1.1 and 1.4 m (docs/bench/merge.md round 11).
+DEFAULT_MIN_SHARED_WALLS = 2.0
 #: The same floor for slides along a corridor (:func:`pinned`): a slide that moves
 #: one doorway off its place leaves ~1 % of a clean corridor unexplained
 #: (tests/test_constraint.py), a slide along a bare corridor nothing. A rival
@@ -128,16 +134,19 @@ class AcceptRule:
     slide_search: bool = True
     slide_metres: float = 6.0
     decisive_floor: float = DEFAULT_DECISIVE_FLOOR
+    min_shared_walls: float = DEFAULT_MIN_SHARED_WALLS
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
         """The thesis's rule: the bare threshold, no guard."""
         return cls(threshold=threshold, ambiguity=0.0, accept_overlap=0.0, probe_rivals=False,
-                   rival_mergers=(), min_constraint=0.0, ambiguity_ratio=0.0, decisive_floor=0.0)
+                   rival_mergers=(), min_constraint=0.0, ambiguity_ratio=0.0, decisive_floor=0.0,
+                   min_shared_walls=0.0)
 
     @property
     def guarded(self) -> bool:
-        return self.ambiguity > 0 or self.accept_overlap > 0 or self.min_constraint > 0
+        return (self.ambiguity > 0 or self.accept_overlap > 0 or self.min_constraint > 0
+                or self.min_shared_walls > 0)
 
     def decides_below(self, score: float) -> bool:
         """Whether a best of ``score`` under the threshold may still be accepted as
@@ -249,10 +258,22 @@ def probe_score(evaluate: Callable[[Rigid2D], EvalResult], a: OccupancyGrid, b: 
     return None if found is None else found[0]
 
 
+def shared_walls(result: EvalResult, a_resolution: float, b_resolution: float) -> float:
+    """Metres of wall a placement rests on: the mean over both maps of the length
+    of its walls on the other's known cells (EvaLIM counts them on the finer
+    lattice, where a coarser map's wall is several cells thick). A wall is taken
+    one cell thick: a filled obstacle counts as its cells of wall."""
+    fine = min(a_resolution, b_resolution) ** 2
+    return 0.5 * (result.compared[0] * fine / a_resolution
+                  + result.compared[1] * fine / b_resolution)
+
+
 def guard(score: float, rival: float | None, overlap_fraction: float | None,
-          rule: AcceptRule, *, floor: float = DISAGREEMENT_FLOOR) -> tuple[str, str]:
+          rule: AcceptRule, *, floor: float = DISAGREEMENT_FLOOR,
+          walls: float | None = None) -> tuple[str, str]:
     """(note, refusal) for a candidate at or above the threshold: refusal is why
-    a guard refuses it ("" when none does), note the evidence."""
+    a guard refuses it ("" when none does), note the evidence. ``walls``: the
+    metres of wall the placement rests on (:func:`shared_walls`; None: not tested)."""
     note = "" if rival is None else f"best distinct rival {rival:.3f}"
     margin = rule.ambiguity
     if rule.margin_overlap > 0 and overlap_fraction:
@@ -266,6 +287,10 @@ def guard(score: float, rival: float | None, overlap_fraction: float | None,
         note += f"{'; ' if note else ''}overlap {100 * overlap_fraction:.0f}% of the smaller map"
         if overlap_fraction < rule.accept_overlap:
             return note, f"{note} < {100 * rule.accept_overlap:.0f}%"
+    if rule.min_shared_walls > 0 and walls is not None:
+        note += f"{'; ' if note else ''}walls shared {walls:.1f} m"
+        if walls < rule.min_shared_walls:
+            return note, f"{note} < {rule.min_shared_walls:g} m"
     return note, ""
 
 
@@ -343,6 +368,8 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
 
     pool = [(c.transform, c.score) for c in result.candidates[1:]]
     frac = best.overlap_cells * cell_area / smaller
+    walls = shared_walls(ev(best.transform), a.resolution, b.resolution) \
+        if rule.min_shared_walls > 0 else None
     if below:
         # Cheap first: a thin overlap, or a rival among the merger's own candidates
         # (rivals only get closer with the second opinions and probes), ends it.
@@ -352,6 +379,9 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
             return Verdict(False, best.score, rule.threshold, own, frac, "",
                            f"overlap {100 * frac:.0f}% of the smaller map < "
                            f"{100 * rule.accept_overlap:.0f}%")
+        if walls is not None and walls < rule.min_shared_walls:
+            return Verdict(False, best.score, rule.threshold, own, frac, "",
+                           f"walls shared {walls:.1f} m < {rule.min_shared_walls:g} m")
         if ratio is not None and ratio < rule.ambiguity_ratio:
             return Verdict(False, best.score, rule.threshold, own, frac, "",
                            f"not decisive: its candidate at {own:.3f} leaves {ratio:.1f}x "
@@ -369,7 +399,7 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
             pool.append((probed[1], probed[0]))
             if rival is None or probed[0] > rival:
                 rival = probed[0]
-    note, refusal = guard(best.score, rival, frac, rule)
+    note, refusal = guard(best.score, rival, frac, rule, walls=walls)
     if below:
         ratio = rule.decisive(best.score, rival)
         if not refusal:

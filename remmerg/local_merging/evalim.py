@@ -62,6 +62,11 @@ class EvalResult:
     s_free: float
     overlap_cells: int
     reason: str = ""
+    #: Cells behind each similarity: A occupied and B known, B occupied and A
+    #: known, A free and B known, B free and A known. How finely the score is
+    #: known: 0 disagreeing cells of 20 walls is not the evidence of 0 of 2000
+    #: (``remmerg.local_merging.acceptance.shared_walls``).
+    compared: tuple[int, int, int, int] = (0, 0, 0, 0)
 
     def as_dict(self) -> dict[str, float | int]:
         return {"score": self.score, "s_occ": self.s_occ, "s_free": self.s_free,
@@ -162,11 +167,13 @@ def _count(*masks: NDArray[np.uint8]) -> int:
     return int(np.count_nonzero(acc))
 
 
-def _similarity(t: NDArray[np.uint8], known: NDArray[np.uint8], near: NDArray[np.uint8]) -> float:
-    """sim / (sim + dis) over cells where one map is T (``t``) and the other known."""
+def _similarity(t: NDArray[np.uint8], known: NDArray[np.uint8],
+                near: NDArray[np.uint8]) -> tuple[float, int]:
+    """(sim / (sim + dis), sim + dis) over cells where one map is T (``t``) and the
+    other known."""
     both = t & known
     total = int(np.count_nonzero(both))
-    return _ratio(int(np.count_nonzero(both & near)), total)
+    return _ratio(int(np.count_nonzero(both & near)), total), total
 
 
 def _ratio(sim: int, total: int) -> float:
@@ -305,14 +312,15 @@ class PairEvaluator:
         if overlap < need:
             return EvalResult(0.0, 0.0, 0.0, overlap, f"overlap {overlap} cells < minimum {need:.0f}")
         # s_T(A vs B): cells where A is T and B known; sim where D_T(B) <= d_max.
-        occ_ab = _similarity(a_occ, bm.known, bm.near_occ)
-        occ_ba = _similarity(bm.occ, a_known, a_near_occ)
-        free_ab = _similarity(a_free, bm.known, bm.near_free)
-        free_ba = _similarity(bm.free, a_known, a_near_free)
+        occ_ab, n_oab = _similarity(a_occ, bm.known, bm.near_occ)
+        occ_ba, n_oba = _similarity(bm.occ, a_known, a_near_occ)
+        free_ab, n_fab = _similarity(a_free, bm.known, bm.near_free)
+        free_ba, n_fba = _similarity(bm.free, a_known, a_near_free)
         s_occ = 0.5 * (occ_ab + occ_ba)
         s_free = 0.5 * (free_ab + free_ba)
         score = self.w_occ * s_occ + (1.0 - self.w_occ) * s_free
-        return EvalResult(float(score), float(s_occ), float(s_free), overlap)
+        return EvalResult(float(score), float(s_occ), float(s_free), overlap,
+                          compared=(n_oab, n_oba, n_fab, n_fba))
 
 
 def evalim(
