@@ -73,8 +73,8 @@ DISAGREEMENT_FLOOR = 0.005
 #: walls that land on the other's known cells) a placement must rest on. A score
 #: of 1.000 on a metre of wall is a fit anywhere a room has a metre of wall like it:
 #: 7 of the 13 gross-wrong accepts on the dev fleets (all but one later deleted)
-#: rested on 0.1-1.6 m, 2 of 585 right ones (both on early staged maps, merged a
-#: stage later) on 1.1 and 1.4 m (docs/bench/merge.md round 11).
+#: rested on 0.1-1.6 m, 2 of 585 right ones (both on early staged maps; no fleet's
+#: figure changed for them) on 1.1 and 1.4 m (docs/bench/merge.md round 11).
 DEFAULT_MIN_SHARED_WALLS = 2.0
 #: The same floor for slides along a corridor (:func:`pinned`): a slide that moves
 #: one doorway off its place leaves ~1 % of a clean corridor unexplained
