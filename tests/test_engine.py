@@ -557,3 +557,36 @@ def test_memory_is_flat_when_map_versions_change_but_not_their_size():
     # (by hash seed, a dict of the package may resize once in the second window:
     # 0.02-2.1 KB measured over PYTHONHASHSEED 1-6 and a CI run, a one-off step)
     assert grown < 8192, f"{grown} bytes more over 20 iterations ({traced})"
+
+
+@pytest.mark.parametrize("items_hold, items_accept, held", [
+    (True, True, True), (True, False, False), (False, True, False)])
+def test_a_merge_through_a_pair_holds_while_its_items_would_merge(items_hold, items_accept,
+                                                                  held):
+    # A merge made through a pair of maps is re-judged on that pair; when the pair
+    # alone no longer carries it, the rule judging the items as any merge of theirs
+    # keeps it (items_hold). The two judgements are faked here: the branching is
+    # what is tested (the judgements are tests/test_acceptance.py's).
+    from remmerg.local_merging.acceptance import Verdict
+
+    engine = deadlocked(Engine(EngineParams(merger="small", min_overlap=700, min_constraint=0.0,
+                                            items_hold=items_hold), SmallOnlyMerger()))
+    for _ in range(6):
+        engine.iterate()
+    root = engine.summary()["roots"][0]
+    h = engine.tree.get(root)
+    assert root in engine._through
+    asked = []
+
+    def judged(hyp, left, right, t, r, a, b, rejected):
+        asked.append({left, right})
+        if (left, right) == (hyp.left, hyp.right):
+            return ("", Verdict(True, r.score, 0.95)) if items_accept else \
+                ("ambiguous: rival", Verdict(False, r.score, 0.95, refusal="ambiguous: rival"))
+        return "no longer decisive", Verdict(False, r.score, 0.95)
+
+    engine._judge_on = judged  # type: ignore[method-assign]
+    refusal, _ = engine._judge_again(h, engine._evaluator(h.left, h.right).evaluate(h.transform))
+    assert (refusal == "") == held
+    assert asked[0] == {"B", "C"}  # the pair it was accepted through, first
+    assert len(asked) == (2 if items_hold else 1)

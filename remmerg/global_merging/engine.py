@@ -370,9 +370,7 @@ class Engine:
         """What re-judging ``h`` proposes on: the renders of the pair it is judged on
         (:meth:`_judged_pair`) and that pair's rejected transforms."""
         left, right, _ = self._judged_pair(h)
-        rejected = [e.hyp.transform if e.hyp.left == left else e.hyp.transform.inverse()
-                    for e in self.rejected.for_pair(left, right)]
-        return self.render(left), self.render(right), rejected
+        return self._rejected_inputs(left, right)
 
     def _judged_pair(self, h: Hypothesis) -> tuple[str, str, Rigid2D]:
         """(left, right, transform) that re-judging ``h`` judges: its items, or, for
@@ -437,9 +435,33 @@ class Engine:
     def _judge_again(self, h: Hypothesis, r: EvalResult) -> tuple[str, Verdict]:
         """``h``, scoring ``r`` on its items' current renders, judged by the
         acceptance rule on the current maps (a fresh local merge of the pair it is
-        judged on beside its own placement): (refusal or "", the verdict)."""
+        judged on beside its own placement): (refusal or "", the verdict).
+
+        A hypothesis accepted through a pair of its maps (:mod:`.parts`) that the
+        pair no longer carries still holds if the rule now accepts it as a merge
+        of its items (``items_hold``): the evidence of any merge of those items."""
         left, right, t = self._judged_pair(h)
-        a, b, rejected = self._recheck_inputs(h)
+        refusal, verdict = self._judge_on(h, left, right, t, r, *self._recheck_inputs(h))
+        if refusal and (left, right) != (h.left, h.right) and self.params.items_hold:
+            on_items = self._evaluator(h.left, h.right).evaluate(h.transform)
+            again, items = self._judge_on(h, h.left, h.right, h.transform, on_items,
+                                          *self._rejected_inputs(h.left, h.right))
+            if not again and items.accepted:
+                return "", items
+        return refusal, verdict
+
+    def _rejected_inputs(self, left: str, right: str
+                         ) -> tuple[OccupancyGrid, OccupancyGrid, list[Rigid2D]]:
+        """The renders of ``left`` and ``right`` and that pair's rejected transforms."""
+        rejected = [e.hyp.transform if e.hyp.left == left else e.hyp.transform.inverse()
+                    for e in self.rejected.for_pair(left, right)]
+        return self.render(left), self.render(right), rejected
+
+    def _judge_on(self, h: Hypothesis, left: str, right: str, t: Rigid2D, r: EvalResult,
+                  a: OccupancyGrid, b: OccupancyGrid,
+                  rejected: list[Rigid2D]) -> tuple[str, Verdict]:
+        """:meth:`_judge_again` on one pair: ``h``'s items, or the pair of maps it
+        was accepted through (placed by ``t``, scoring ``r``)."""
         fresh = self.proposer.propose(self.merger, a, b, rejected, self._options)
         if (left, right) == (h.left, h.right):
             # The rule at the threshold of the items' size (a decisive hypothesis keeps

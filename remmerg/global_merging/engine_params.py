@@ -113,6 +113,7 @@ class EngineParams:
     recheck_refine: bool = True
     release_decayed: bool = True
     hold_decisive: bool = True
+    items_hold: bool = True
     recheck_guard: float = 0.05
     max_rejected_per_pair: int = 16
     ambiguity: float = 0.05

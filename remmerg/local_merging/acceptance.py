@@ -57,8 +57,9 @@ from .local_merger import DEFAULT_THRESHOLD, MergeOptions, MergeResult, get_merg
 from .refinement import refine
 from .rivals import probe_rival
 
-__all__ = ["AcceptRule", "MAX_ALTERNATIVES", "Verdict", "best_rival", "distinct_alternatives", "guard", "judge", "known_area", "pinned",
-           "probe_rival_placement", "probe_score", "shared_walls", "slide_rival"]
+__all__ = ["AcceptRule", "MAX_ALTERNATIVES", "Verdict", "best_rival", "distinct_alternatives",
+           "guard", "judge", "known_area", "pinned", "probe_rival_placement", "probe_score",
+           "shared_walls", "slide_rival"]
 
 
 #: ``AcceptRule.ambiguity_ratio``: a rival must leave less than 3 times the
