@@ -15,6 +15,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from ..local_merging.acceptance import Verdict, best_rival, guard, pinned, shared_walls
+from ..local_merging.evalim import EvalResult
 from ..maps.transform import Rigid2D
 from .events import Event
 
@@ -61,7 +62,7 @@ def attempt_component(eng: Engine, x: str, y: str, sub: str, sig: str,
                      reason=f"{note}: {len(res.candidates)} candidates"))
     whole_rejected = eng._usable_rejections(y, x, emit)
     pose = eng.tree.poses(y)[sub]
-    placed: list[tuple[Rigid2D, float, int, bool, float]] = []  # ..., passes, walls
+    placed: list[tuple[Rigid2D, float, int, bool, EvalResult]] = []  # ..., passes, EvaLIM
     evaluator = eng._evaluator(y, x) if res.candidates else None
     tol = eng._tolerance(y)
     local_thr = eng.params.threshold_for(eng.tree.size(sub) + eng.tree.size(x))
@@ -73,8 +74,7 @@ def attempt_component(eng: Engine, x: str, y: str, sub: str, sig: str,
         r = evaluator.evaluate(t)
         # Only a successful local merge with the part is worth placing in the
         # whole; the others still count as rivals of the chosen placement.
-        placed.append((t, r.score, r.overlap_cells, c.score >= local_thr,
-                       shared_walls(r, eng.render(y).resolution, eng.render(x).resolution)))
+        placed.append((t, r.score, r.overlap_cells, c.score >= local_thr, r))
     eligible = [p for p in placed if p[3]]
     if not eligible:
         emit(eng._event("fail", left=y, right=x, threshold=thr, merger=res.merger,
@@ -85,7 +85,8 @@ def attempt_component(eng: Engine, x: str, y: str, sub: str, sig: str,
     dist, angle = eng.params.rival_cells * eng._cell(y), math.radians(rule.rival_degrees)
     rival = best_rival([(p[0], p[1]) for p in placed], best[0], dist=dist, angle=angle)
     smaller = max(1, min(eng.render(y).known_count(), eng.render(x).known_count()))
-    more, refusal = (guard(best[1], rival, best[2] / smaller, rule, walls=best[4])
+    walls = shared_walls(best[4], eng.render(y).resolution, eng.render(x).resolution)
+    more, refusal = (guard(best[1], rival, best[2] / smaller, rule, walls=walls)
                      if rule.guarded else ("", ""))
     if not refusal and best[1] >= thr:
         more, refusal = pinned(eng.render(y), eng.render(x), best[0], rule, more)
