@@ -590,3 +590,57 @@ def test_a_merge_through_a_pair_holds_while_its_items_would_merge(items_hold, it
     assert (refusal == "") == held
     assert asked[0] == {"B", "C"}  # the pair it was accepted through, first
     assert len(asked) == (2 if items_hold else 1)
+
+
+@pytest.mark.parametrize("items_settle, items, merged", [
+    (True, "real", True), (True, "refused", False), (True, "close rival", False),
+    (True, "far rival", True), (False, "real", False)])
+def test_a_refused_pair_of_maps_is_settled_on_their_items(items_settle, items, merged):
+    # The pair B, C alone is refused here (faked: as in a periodic corridor, a rival
+    # placement of the two maps within the margin); carried to the items, where A's
+    # map is evidence too, its placement is judged by the whole rule on the renders
+    # (items_settle), and must be decisive there: its best distinct rival must leave
+    # 3x its disagreement. The items' judgement is the real one, or faked: refused,
+    # or accepted with a rival that leaves 1.5x or 4x.
+    from dataclasses import replace
+
+    from remmerg.local_merging.acceptance import Verdict
+
+    engine = deadlocked(Engine(EngineParams(merger="small", min_overlap=700, min_constraint=0.0,
+                                            items_settle=items_settle), SmallOnlyMerger()))
+    real_pair, real_items = engine._judge_pair, engine._judge_items
+    refused, asked = [], []
+
+    def pair(left, right, sig, emit, note=""):
+        res, verdict, thr = real_pair(left, right, sig, emit, note)
+        if note and verdict is not None and verdict.accepted:
+            refused.append({left, right})
+            verdict = Verdict(False, verdict.score, thr, refusal="ambiguous: faked rival")
+        return res, verdict, thr
+
+    def judged(left, right, carried, rule):
+        asked.append({left, right})
+        verdict, best = real_items(left, right, carried, rule)
+        if items == "refused":
+            verdict = Verdict(False, verdict.score, rule.threshold, refusal="ambiguous: faked")
+        elif verdict.accepted and items != "real":
+            lack = 1.5 if items == "close rival" else 4.0
+            verdict = replace(verdict, rival=1.0 - lack * max(1.0 - best.score, 0.005))
+        return verdict, best
+
+    engine._judge_pair = pair  # type: ignore[method-assign]
+    engine._judge_items = judged  # type: ignore[method-assign]
+    events = [e for _ in range(6) for e in engine.iterate()]
+    summary = engine.summary()
+    assert refused and refused[0] == {"B", "C"}
+    assert summary["largest"] == (3 if merged else 2)
+    assert bool(asked) == items_settle  # refused pairs (B, C; A, C under the threshold)
+    if merged:
+        root = summary["roots"][0]
+        accepted = [e for e in events if e.kind == "accept"]
+        assert len(accepted) == 1 and "settled on the items" in accepted[0].reason
+        assert "B of" in accepted[0].reason  # the pair that placed it
+        assert root not in engine._through  # an ordinary merge of the items: judged on them
+        pose = summary["maps"]["C"]
+        assert Rigid2D(pose["x"], pose["y"], pose["yaw"]).close_to(
+            true_rel(engine.tree.leftmost(root), "C"), dist=RES, angle=1e-6)

@@ -597,6 +597,26 @@ class Engine:
             self._keep_near_misses(left, right, res, thr, rule)
         return res, verdict, thr
 
+    def _judge_items(self, left: str, right: str, carried: list[Candidate], rule: Any
+                     ) -> tuple[Verdict, Candidate | None]:
+        """``carried`` (placements of ``right`` in ``left`` scored on their renders)
+        beside a fresh local merge of the two renders, the best of all judged by
+        ``rule``: (verdict, that best). Its local merges (the fresh one, the second
+        opinions) are made here, not through the proposer: whether they are needed
+        depends on a refusal made in the same iteration, so no plan can hold them,
+        and the workers' plans stay exactly the requests the engine makes of them."""
+        a, b, rejected = self._rejected_inputs(left, right)
+        fresh = self.merger.propose(a, b, rejected, self._options)
+        cands = sorted((*carried, *fresh.candidates), key=lambda c: -c.score)
+        best = cands[0]
+        verdict = judge(a, b, MergeResult(tuple(cands), merger=best.merger or self.merger.name),
+                        rule, options=self._options, rejected=rejected,
+                        reference_area=self._reference_area(left, right),
+                        evaluate=self._evaluator(left, right).evaluate, cell=self._cell(left),
+                        extra=self._doubted(left, right, rule.threshold - rule.ambiguity,
+                                            fresh.skipped))
+        return verdict, best
+
     def _keep_near_misses(self, left: str, right: str, res: MergeResult, thr: float,
                           rule: Any) -> None:
         keep_near_misses(self, left, right, res, thr, rule)

@@ -58,7 +58,11 @@ class EngineParams:
     ``part_merging`` (on; session 7) tries then a pair of local maps, one in each of
     two top-level items, never attempted on those maps' versions: if the rule
     accepts their merge as it would two lone maps', the items are merged by it
-    (:mod:`.parts`).
+    (:mod:`.parts`). ``items_hold`` (on; session 9) keeps such a merge, when its
+    pair no longer carries it, while the rule accepts it as a merge of its items;
+    ``items_settle`` (on; session 10) settles a pair the rule refused there on the
+    items: its placements, carried to the items, are judged on their renders and
+    one that is decisive there is accepted.
 
     Three acceptance guards are not in the thesis (set all to 0 for its rule): a
     passing candidate is refused when a distinct placement (beyond ``rival_cells``
@@ -114,6 +118,7 @@ class EngineParams:
     release_decayed: bool = True
     hold_decisive: bool = True
     items_hold: bool = True
+    items_settle: bool = True
     recheck_guard: float = 0.05
     max_rejected_per_pair: int = 16
     ambiguity: float = 0.05

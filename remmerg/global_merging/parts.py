@@ -27,6 +27,16 @@ lies there. The hypothesis keeps that lower bar as its threshold; when its maps
 grow, its re-judging re-judges the pair ``p``, ``q`` (``Engine._judged_pair``), so
 that it stays only while the evidence it was accepted on holds.
 
+A pair the rule refuses -- two placements it cannot tell apart, or a best under
+the threshold that is not decisive -- is settled on its items (``items_settle``,
+session 10): the pair's placements, carried to the items, are scored on their
+renders, where the other maps of both components are evidence too, and judged by
+the whole rule beside the items' own candidates. One that wins there *decisively*
+(its best distinct rival leaves ``ambiguity_ratio`` times its disagreement, at any
+score) is accepted as an ordinary merge of the items. This is the issue's "the
+pair's component instead of its single map decides it": in a corridor of identical
+bays, a robot's map fits two bays, the component it lies in fits one.
+
 Pure: the engine passes itself through :class:`PartHost`.
 """
 
@@ -37,7 +47,7 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from ..local_merging.acceptance import Verdict, best_rival, guard, shared_walls
-from ..local_merging.local_merger import MergeResult
+from ..local_merging.local_merger import Candidate, MergeResult
 from ..maps.transform import Rigid2D
 from .component_host import ComponentHost
 from .components import tiebreak
@@ -60,6 +70,9 @@ class PartHost(ComponentHost, Protocol):
     def _orient(self, a: str, b: str) -> tuple[str, str]: ...
 
     def _keep_alternatives(self, left: str, right: str, verdict: Verdict) -> None: ...
+
+    def _judge_items(self, left: str, right: str, carried: list[Candidate], rule: Any
+                     ) -> tuple[Verdict, Candidate | None]: ...
 
 
 def _untried(eng: ComponentHost) -> list[tuple[tuple[int, int], str, str, str, str, str]]:
@@ -96,6 +109,52 @@ def next_part(eng: ComponentHost) -> tuple[str, str, str, str, str] | None:
     return min(keyed, key=lambda k: k[0])[1:] if keyed else None
 
 
+def _carried(eng: ComponentHost, p: str, q: str, x: str, y: str, left: str,
+             t_pq: Rigid2D) -> Rigid2D:
+    """The placement ``t_pq`` of map ``q`` in map ``p`` carried to the items': ``y`` in
+    ``x``, or its inverse when ``left`` is ``y``."""
+    pose_x, pose_y = eng.tree.map_poses(x)[p], eng.tree.map_poses(y)[q]
+    t_xy = pose_x @ t_pq @ pose_y.inverse()
+    return t_xy if left == x else t_xy.inverse()
+
+
+def _settle_on_items(eng: PartHost, p: str, q: str, x: str, y: str, res: MergeResult,
+                     note: str, emit: Callable[[Event], None]) -> bool:
+    """A pair of maps the rule refused, settled on their items (``items_settle``).
+
+    The pair's placements -- its best and the rivals that made it ambiguous or not
+    decisive -- are carried to the items and scored on their renders, where the
+    rest of both components is evidence too; beside the items' own candidates (a
+    fresh local merge of the renders), the best of them is judged by the whole
+    rule at the items' threshold (every guard, probes, second opinion, the pair's
+    held placements), and must be decisive there: its best distinct rival leaves
+    ``ambiguity_ratio`` times its disagreement, at any score, since the maps alone
+    were ambiguous. Only a carried placement that wins there is accepted, as an
+    ordinary merge of the items: its re-judging judges the items."""
+    left, right = eng._orient(x, y)
+    evaluate = eng._evaluator(left, right).evaluate
+    carried = []
+    for c in res.candidates:
+        t = _carried(eng, p, q, x, y, left, c.transform)
+        carried.append(Candidate.scored(t, evaluate(t), c.merger or res.merger))
+    thr = eng.params.threshold_for(eng.tree.size(left) + eng.tree.size(right))
+    rule = eng.params.accept_rule(thr)
+    top = max(carried, key=lambda c: c.score)
+    if top.score < thr and not rule.decides_below(top.score):
+        return False  # cheap: not even a candidate on the items
+    verdict, best = eng._judge_items(left, right, carried, rule)
+    if best is None or not verdict.accepted or not any(best is c for c in carried):
+        return False
+    # The maps alone could not tell their placements apart: the items must, by the
+    # margin a best under the threshold needs (point 6), whatever its score.
+    ratio = rule.decisive(best.score, verdict.rival)
+    if ratio is None or ratio < rule.ambiguity_ratio:
+        return False
+    return eng._decide(left, right, best.transform, best.score, thr, best.merger,
+                       f"{note}: the maps' placement settled on the items "
+                       f"({res.best.score if res.best else 0:.3f} on the maps)", emit, verdict)
+
+
 def attempt_part(eng: PartHost, p: str, q: str, x: str, y: str, sig: str,
                  emit: Callable[[Event], None]) -> bool:
     """Merge top-level ``x`` and ``y`` if the rule accepts a merge of their maps
@@ -111,12 +170,9 @@ def attempt_part(eng: PartHost, p: str, q: str, x: str, y: str, sig: str,
                          reason=f"{note}: {verdict.refusal or verdict.reason}"))
         if verdict.refusal:
             eng._keep_alternatives(p, q, verdict)
-        return False
+        return eng.params.items_settle and _settle_on_items(eng, p, q, x, y, res, note, emit)
     left, right = eng._orient(x, y)
-    # The maps' placement carried to the items': q in p -> y in x (or its inverse).
-    pose_x, pose_y = eng.tree.map_poses(x)[p], eng.tree.map_poses(y)[q]
-    t_xy = pose_x @ best.transform @ pose_y.inverse()
-    t = t_xy if left == x else t_xy.inverse()
+    t = _carried(eng, p, q, x, y, left, best.transform)
     thr = eng.params.threshold_for(eng.tree.size(left) + eng.tree.size(right))
     rule = eng.params.accept_rule(thr)
     floor = min(thr, rule.decisive_floor) if rule.decides_below(rule.decisive_floor) else thr
