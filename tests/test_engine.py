@@ -635,6 +635,11 @@ def test_a_refused_pair_of_maps_is_settled_on_their_items(items_settle, items, m
     assert refused and refused[0] == {"B", "C"}
     assert summary["largest"] == (3 if merged else 2)
     assert bool(asked) == items_settle  # refused pairs (B, C; A, C under the threshold)
+    unsettled = [e.reason for e in events if e.kind == "fail" and "not settled" in e.reason]
+    if items_settle and not merged:
+        assert unsettled  # the log says why
+    if items == "close rival" and items_settle:
+        assert any("leaves 1.5x < 3x" in r for r in unsettled)
     if merged:
         root = summary["roots"][0]
         accepted = [e for e in events if e.kind == "accept"]

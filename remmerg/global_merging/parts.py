@@ -131,6 +131,8 @@ def _settle_on_items(eng: PartHost, p: str, q: str, x: str, y: str, res: MergeRe
     ``ambiguity_ratio`` times its disagreement, at any score, since the maps alone
     were ambiguous. Only a carried placement that wins there is accepted, as an
     ordinary merge of the items: its re-judging judges the items."""
+    if eng.params.ambiguity <= 0:
+        return False  # no rivals are measured (the thesis's rule): nothing can be decisive
     left, right = eng._orient(x, y)
     evaluate = eng._evaluator(left, right).evaluate
     carried = []
@@ -143,12 +145,24 @@ def _settle_on_items(eng: PartHost, p: str, q: str, x: str, y: str, res: MergeRe
     if top.score < thr and not rule.decides_below(top.score):
         return False  # cheap: not even a candidate on the items
     verdict, best = eng._judge_items(left, right, carried, rule)
-    if best is None or not verdict.accepted or not any(best is c for c in carried):
+    if best is None:
         return False
     # The maps alone could not tell their placements apart: the items must, by the
     # margin a best under the threshold needs (point 6), whatever its score.
     ratio = rule.decisive(best.score, verdict.rival)
-    if ratio is None or ratio < rule.ambiguity_ratio:
+    why = ""
+    if not any(best is c for c in carried):
+        why = "the items' own candidate wins"
+    elif not verdict.accepted:
+        why = verdict.refusal or verdict.note or "not decisive"
+    elif ratio is None:
+        why = "no distinct rival to measure its margin against"
+    elif ratio < rule.ambiguity_ratio:
+        why = f"its rival leaves {ratio:.1f}x < {rule.ambiguity_ratio:g}x"
+    if why:
+        emit(eng._event("fail", left=left, right=right, transform=best.transform,
+                         score=best.score, threshold=thr, merger=best.merger,
+                         reason=f"{note}: not settled on the items: {why}"))
         return False
     return eng._decide(left, right, best.transform, best.score, thr, best.merger,
                        f"{note}: the maps' placement settled on the items "
