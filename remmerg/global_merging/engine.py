@@ -472,12 +472,9 @@ class Engine:
             thr = self.params.threshold_for(2)
         mine = Candidate(t, r.score, r.s_occ, r.s_free, r.overlap_cells, h.merger)
         rule = self.params.accept_rule(thr)
-        verdict = judge(a, b, MergeResult((mine, *fresh.candidates), merger=h.merger), rule,
-                        options=self._options, rejected=rejected, propose=self._opinion,
-                        reference_area=self._reference_area(left, right),
-                        evaluate=self._evaluator(left, right).evaluate, cell=self._cell(left),
-                        extra=self._doubted(left, right, min(h.threshold, thr) - rule.ambiguity,
-                                            fresh.skipped))
+        verdict = self._judge_among(left, right, a, b, rejected, (mine, *fresh.candidates),
+                                    h.merger, rule, fresh.skipped,
+                                    min(h.threshold, thr) - rule.ambiguity, self._opinion)
         if mine.score < rule.threshold and not verdict.accepted:
             return verdict.note or "no longer decisive", verdict
         return (verdict.refusal if verdict.refusal.startswith("ambiguous") else ""), verdict
@@ -598,24 +595,35 @@ class Engine:
         return res, verdict, thr
 
     def _judge_items(self, left: str, right: str, carried: list[Candidate], rule: Any
-                     ) -> tuple[Verdict, Candidate | None]:
-        """``carried`` (placements of ``right`` in ``left`` scored on their renders)
-        beside a fresh local merge of the two renders, the best of all judged by
-        ``rule``: (verdict, that best). Its local merges (the fresh one, the second
-        opinions) are made here, not through the proposer: whether they are needed
-        depends on a refusal made in the same iteration, so no plan can hold them,
-        and the workers' plans stay exactly the requests the engine makes of them."""
+                     ) -> tuple[Verdict, Candidate]:
+        """``carried`` (placements of ``right`` in ``left`` scored on their renders,
+        at least one) beside a fresh local merge of the two renders, the best of all
+        judged by ``rule``: (verdict, that best). Its local merges (the fresh one,
+        the second opinions) are made here, not through the proposer: whether they
+        are needed depends on a refusal made in the same iteration, so no plan can
+        hold them, and the workers' plans stay exactly the requests the engine makes
+        of them."""
         a, b, rejected = self._rejected_inputs(left, right)
         fresh = self.merger.propose(a, b, rejected, self._options)
         cands = sorted((*carried, *fresh.candidates), key=lambda c: -c.score)
-        best = cands[0]
-        verdict = judge(a, b, MergeResult(tuple(cands), merger=best.merger or self.merger.name),
-                        rule, options=self._options, rejected=rejected,
-                        reference_area=self._reference_area(left, right),
-                        evaluate=self._evaluator(left, right).evaluate, cell=self._cell(left),
-                        extra=self._doubted(left, right, rule.threshold - rule.ambiguity,
-                                            fresh.skipped))
-        return verdict, best
+        verdict = self._judge_among(left, right, a, b, rejected, tuple(cands),
+                                    cands[0].merger or self.merger.name, rule, fresh.skipped,
+                                    rule.threshold - rule.ambiguity, None)
+        return verdict, cands[0]
+
+    def _judge_among(self, left: str, right: str, a: OccupancyGrid, b: OccupancyGrid,
+                     rejected: list[Rigid2D], cands: tuple[Candidate, ...], merger: str,
+                     rule: Any, skipped: Iterable[Candidate], floor: float,
+                     propose: Any) -> Verdict:
+        """The rule on ``cands`` (best first) for ``right`` in ``left`` (renders ``a``,
+        ``b``), with the pair's held placements scoring at least ``floor`` and the
+        merger's ``skipped`` candidates as rivals; second opinions by ``propose``
+        (None: computed here)."""
+        return judge(a, b, MergeResult(cands, merger=merger), rule, options=self._options,
+                     rejected=rejected, propose=propose,
+                     reference_area=self._reference_area(left, right),
+                     evaluate=self._evaluator(left, right).evaluate, cell=self._cell(left),
+                     extra=self._doubted(left, right, floor, skipped))
 
     def _keep_near_misses(self, left: str, right: str, res: MergeResult, thr: float,
                           rule: Any) -> None:

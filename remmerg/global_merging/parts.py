@@ -72,7 +72,7 @@ class PartHost(ComponentHost, Protocol):
     def _keep_alternatives(self, left: str, right: str, verdict: Verdict) -> None: ...
 
     def _judge_items(self, left: str, right: str, carried: list[Candidate], rule: Any
-                     ) -> tuple[Verdict, Candidate | None]: ...
+                     ) -> tuple[Verdict, Candidate]: ...
 
 
 def _untried(eng: ComponentHost) -> list[tuple[tuple[int, int], str, str, str, str, str]]:
@@ -145,8 +145,6 @@ def _settle_on_items(eng: PartHost, p: str, q: str, x: str, y: str, res: MergeRe
     if top.score < thr and not rule.decides_below(top.score):
         return False  # cheap: not even a candidate on the items
     verdict, best = eng._judge_items(left, right, carried, rule)
-    if best is None:
-        return False
     # The maps alone could not tell their placements apart: the items must, by the
     # margin a best under the threshold needs (point 6), whatever its score.
     ratio = rule.decisive(best.score, verdict.rival)
@@ -166,7 +164,7 @@ def _settle_on_items(eng: PartHost, p: str, q: str, x: str, y: str, res: MergeRe
         return False
     return eng._decide(left, right, best.transform, best.score, thr, best.merger,
                        f"{note}: the maps' placement settled on the items "
-                       f"({res.best.score if res.best else 0:.3f} on the maps)", emit, verdict)
+                       f"({res.candidates[0].score:.3f} on the maps)", emit, verdict)
 
 
 def attempt_part(eng: PartHost, p: str, q: str, x: str, y: str, sig: str,
