@@ -14,7 +14,10 @@ tree, every merge ever accepted and how many were later deleted, loop-closed
 accepts, and the right candidates the rule refused, by reason. With ``--decidable``
 also the *decidable ceiling* (:func:`decidable_ceiling`): the largest group through
 pairs whose truth the rule would accept had the search found it, and why the other
-pairs sharing >= 20 % are refused (evidence no rule on the pair can use).
+pairs sharing >= 20 % are refused (evidence no rule on the pair can use). With
+``--fleet-decidable`` the *fleet-decidable ceiling* (:mod:`.ceilings`): the largest
+group an engine that only ever made right merges could build with the rule, judging
+whole groups rendered at their true poses as well as pairs of their maps.
 
 A hypothesis <A, B, T> is incorrect when, at the centroid of B's known cells, T
 and the true transform (from the dataset's truth) differ by more than
@@ -51,6 +54,8 @@ from remmerg.local_merging.local_merger import available_mergers
 from remmerg.maps.grid import Lattice, OccupancyGrid, warp_array
 from remmerg.maps.mapio import read_map
 from remmerg.maps.transform import Rigid2D
+
+from .ceilings import ceilings, decidable_ceiling, fleet_decidable_ceiling
 
 MAPS = shared_maps()
 WORLDS = ["freiburg_079", "freiburg_101", "hbrs_athome_lab", "intel_lab", "rplidar_office",
@@ -95,6 +100,10 @@ class FleetResult:
     #: >= 20 % are not decidable.
     decidable: int = -1
     undecidable: dict[str, int] = field(default_factory=dict)
+    #: :func:`fleet_decidable_ceiling` (-1: not measured) and why the groups it
+    #: leaves apart are not joined.
+    fleet_decidable: int = -1
+    fleet_undecidable: dict[str, int] = field(default_factory=dict)
     refused_right: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -161,80 +170,6 @@ def fleet_for(world: str, robots: int, seed: int, duration: float, stages: int,
     return fleet
 
 
-def true_overlaps(fleet: Any, params: EngineParams) -> list[tuple[str, str, Any, Rigid2D, float]]:
-    """(a, b, evaluator, true transform of b in a, overlap share) of every pair of
-    the fleet's final maps: the shared cells at the truth over the smaller map's known cells."""
-    names = sorted(fleet.maps)
-    opts = params.merge_options()
-    out = []
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            ga, gb = fleet.maps[a], fleet.maps[b]
-            ev = opts.evaluator(ga, gb)
-            truth = fleet.truth[a].inverse() @ fleet.truth[b]
-            share = ev.evaluate(truth).overlap_cells / max(1, min(ga.known_count(), gb.known_count()))
-            out.append((a, b, ev, truth, share))
-    return out
-
-
-def ceilings(fleet: Any, params: EngineParams) -> tuple[int, int]:
-    """Largest groups reachable through pairs whose true placement overlaps at least
-    20 % and at least 10 % of the smaller map's known cells (the connectivity ceiling)."""
-    names = sorted(fleet.maps)
-    shares = {(a, b): share for a, b, _, _, share in true_overlaps(fleet, params)}
-    return tuple(largest_connected(names, [p for p, f in shares.items() if f >= lim])
-                 for lim in (0.2, 0.1))  # type: ignore[return-value]
-
-
-def decidable_ceiling(fleet: Any, params: EngineParams) -> tuple[int, dict[str, int]]:
-    """The largest group reachable through pairs the rule would accept if the
-    search had found the truth: for every pair of final maps whose true placement
-    overlaps >= 20 % of the smaller map, the truth (hill-climbed on EvaLIM, as the
-    mergers polish their bests) is put first among the merger's own candidates and
-    judged by the engine's rule at the threshold, second opinion and probes included.
-    What separates the connectivity ceiling from this one is evidence no EvaLIM
-    rule on the pair can use: the truth not scoring clearly above a distinct
-    placement (ambiguous; a repeated or symmetric world), too little shared (thin),
-    shared walls all one way (degenerate), or a truth under the decisive floor.
-    Returns (largest group, {reason: pairs}) over the pairs sharing >= 20 %."""
-    from remmerg.local_merging.acceptance import judge
-    from remmerg.local_merging.local_merger import Candidate, MergeResult, get_merger
-    from remmerg.local_merging.refinement import refine
-
-    names = sorted(fleet.maps)
-    opts, rule = params.merge_options(), params.accept_rule(params.threshold)
-    merger = get_merger(params.merger)
-    links, why = [], {}
-    for a, b, ev, truth, share in true_overlaps(fleet, params):
-        if share < 0.2:
-            continue
-        ga, gb = fleet.maps[a], fleet.maps[b]
-        t, r = refine(ev.evaluate, truth, max(ga.resolution, gb.resolution))
-        found = merger.propose(ga, gb, (), opts)
-        res = MergeResult((Candidate.scored(t, r, "oracle"), *found.candidates), merger="oracle")
-        verdict = judge(ga, gb, res, rule, options=opts, evaluate=ev.evaluate)
-        if verdict.accepted:
-            links.append((a, b))
-            continue
-        reason = _undecidable(verdict, r.score, rule)
-        why[reason] = why.get(reason, 0) + 1
-    return largest_connected(names, links), why
-
-
-def _undecidable(verdict: Any, score: float, rule: Any) -> str:
-    """Why the rule refuses a truth: ambiguous, thin, degenerate, not decisive (under
-    the threshold, its rival too close by the ratio, or none) or under the floor."""
-    why = verdict.refusal or verdict.note
-    if score < rule.threshold and not rule.decides_below(score):
-        return "under the floor"
-    for word, name in (("ambiguous", "ambiguous"), ("degenerate", "degenerate"),
-                       ("of the smaller map <", "thin"), ("decisive", "not decisive"),
-                       ("no distinct rival", "not decisive")):
-        if word in why:
-            return name
-    return why.split(":")[0] or "refused"
-
-
 def engine_params(args: argparse.Namespace, seed: int) -> EngineParams:
     return EngineParams(merger=args.merger, adaptive=args.adaptive, seed=seed,
                         component_merging=args.component_merging,
@@ -285,6 +220,8 @@ def run_fleet(world: str, robots: int, seed: int, args: argparse.Namespace,
     res.ceil20, res.ceil10 = ceilings(fleet, params)
     if args.decidable and (final or "final" not in args.modes.split(",")):
         res.decidable, res.undecidable = decidable_ceiling(fleet, params)
+    if args.fleet_decidable and (final or "final" not in args.modes.split(",")):
+        res.fleet_decidable, res.fleet_undecidable = fleet_decidable_ceiling(fleet, params)
     summary = eng.summary()
     res.largest = summary["largest"]
     res.final_hyps = len(summary["hypotheses"])
@@ -333,7 +270,9 @@ def quality(args: argparse.Namespace) -> list[FleetResult]:
             out.append(r)
             print(f"  {r.mode:6s} {r.world:20s} robots {r.robots} seed {r.seed}: largest "
                   f"{r.largest}/{r.robots} (ceilings {r.ceil20}/{r.ceil10}"
-                  f"{f', decidable {r.decidable} {r.undecidable}' if r.decidable >= 0 else ''}), gross {r.gross}, "
+                  f"{f', decidable {r.decidable} {r.undecidable}' if r.decidable >= 0 else ''}"
+                  f"{f', fleet-decidable {r.fleet_decidable} {r.fleet_undecidable}' if r.fleet_decidable >= 0 else ''}"
+                  f"), gross {r.gross}, "
                   f"near {r.near}, loop-closed {r.by_loop}, refused right {r.refused_right}, {r.seconds:.1f} s",
                   file=sys.stderr, flush=True)
     # The decidable ceiling is of the final maps: measured once per fleet.
@@ -341,6 +280,10 @@ def quality(args: argparse.Namespace) -> list[FleetResult]:
     for r in out:
         if r.decidable < 0 and (m := measured.get((r.world, r.seed))):
             r.decidable, r.undecidable = m.decidable, m.undecidable
+    measured = {(r.world, r.seed): r for r in out if r.fleet_decidable >= 0}
+    for r in out:
+        if r.fleet_decidable < 0 and (m := measured.get((r.world, r.seed))):
+            r.fleet_decidable, r.fleet_undecidable = m.fleet_decidable, m.fleet_undecidable
     return out
 
 
@@ -501,17 +444,22 @@ def pair_rule(args: argparse.Namespace) -> dict[str, int]:
 
 def print_quality(rows: list[FleetResult]) -> None:
     dec = any(r.decidable >= 0 for r in rows)
+    fdec = any(r.fleet_decidable >= 0 for r in rows)
     print("| mode | world | seed | robots | largest | largest right | ceiling 20 % / 10 % "
           + ("| decidable (not: why) " if dec else "")
+          + ("| fleet-decidable (not: why) " if fdec else "")
           + "| gross (>20 cells/10 deg) | near (3-20 cells) | accepted ever | deleted "
           "| wrong accepted / deleted | right candidates refused | time s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if dec else ""))
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if dec else "")
+          + ("---|" if fdec else ""))
     for r in rows:
         refused = ", ".join(f"{k} {v}" for k, v in sorted(r.refused_right.items())) or "-"
         why = ", ".join(f"{k} {v}" for k, v in sorted(r.undecidable.items()))
+        fwhy = ", ".join(f"{k} {v}" for k, v in sorted(r.fleet_undecidable.items()))
         print(f"| {r.mode} | {r.world} | {r.seed} | {r.robots} | {r.largest} ({r.largest_pct:.0f} %) "
               f"| {r.largest_right} | {r.ceil20} / {r.ceil10} "
-              + (f"| {r.decidable}{f' ({why})' if why else ''} " if dec else "") +
+              + (f"| {r.decidable}{f' ({why})' if why else ''} " if dec else "")
+              + (f"| {r.fleet_decidable}{f' ({fwhy})' if fwhy else ''} " if fdec else "") +
               f"| {r.gross} | {r.near} | {r.accepted} | {r.deleted} "
               f"| {r.wrong_accepted} / {r.wrong_deleted} | {refused} | {r.seconds:.1f} |")
     for mode in sorted({r.mode for r in rows}):
@@ -523,7 +471,8 @@ def print_quality(rows: list[FleetResult]) -> None:
         print(f"| **{mode}, mean of {n}** | | | {sum(r.robots for r in sel) / n:.1f} "
               f"| **{pct(lambda r: r.largest):.1f} %** | {pct(lambda r: r.largest_right):.1f} % "
               f"| {pct(lambda r: r.ceil20):.1f} % / {pct(lambda r: r.ceil10):.1f} % "
-              + (f"| {pct(lambda r: r.decidable):.1f} % " if dec else "") +
+              + (f"| {pct(lambda r: r.decidable):.1f} % " if dec else "")
+              + (f"| {pct(lambda r: r.fleet_decidable):.1f} % " if fdec else "") +
               f"| **{sum(r.gross for r in sel)}** | {sum(r.near for r in sel)} "
               f"| {sum(r.accepted for r in sel)} | {sum(r.deleted for r in sel)} "
               f"| {sum(r.wrong_accepted for r in sel)} / {sum(r.wrong_deleted for r in sel)} | "
@@ -605,6 +554,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="also the decidable ceiling: the largest group through pairs (sharing "
                         ">= 20 %%) whose truth the rule would accept had the search found it, "
                         "and why the others are not (adds a search per such pair)")
+    p.add_argument("--fleet-decidable", action="store_true",
+                   help="also the fleet-decidable ceiling: the largest group an engine that "
+                        "only ever made right merges could build with the rule, judging groups "
+                        "rendered at their true poses and pairs of their maps (adds searches)")
     p.add_argument("--tol-cells", type=float, default=3.0)
     p.add_argument("--tol-deg", type=float, default=3.0)
     p.add_argument("--skip-quality", action="store_true")
