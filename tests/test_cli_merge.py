@@ -130,3 +130,36 @@ def test_a_map_with_no_known_cell_is_its_own_root(tmp_path, capsys):
     good = write_map(crop("A", 0, 30), tmp_path / "A.yaml")
     doc = run_json(capsys, [str(good), str(empty)])
     assert sorted(doc["roots"]) == ["A", "E"] and doc["largest"] == 1
+
+
+def test_the_account_says_why_two_roots_stay_apart(tmp_path, capsys):
+    # Two robots in a room that looks the same after a half-turn: the truth has a
+    # rival as good, so the rule keeps them apart, and the account says so with
+    # the closest call's score and reason.
+    from test_rivals import symmetric_room, window
+
+    world = symmetric_room()
+    paths = [write_map(window(world, 0, 80), tmp_path / "A.yaml"),
+             write_map(window(world, 0, 80, frame_x=3.0), tmp_path / "B.yaml")]
+    assert cmd_merge.main([str(p) for p in paths] + ["--steps", "2", "--merger", "hough", "-q"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("2 root(s) over 2 map(s); largest holds 1")
+    i = lines.index("kept apart (the closest refused placement between two roots):")
+    (apart,) = lines[i + 1:]
+    assert apart.startswith("  A | B: ") and "ambiguous" in apart
+
+
+def test_kept_apart_takes_the_latest_closest_call_and_skips_split_sides():
+    from remmerg.tools.cmd_merge import Refusal, kept_apart
+
+    summary = {"roots": ["h1", "C", "D"],
+               "maps": {"A": {"root": "h1"}, "B": {"root": "h1"}, "C": {"root": "C"},
+                        "D": {"root": "D"}}}
+    fs = frozenset
+    refusals = [Refusal(1, fs({"A"}), fs({"C"}), 0.99, "early, on smaller maps"),
+                Refusal(5, fs({"C"}), fs({"A", "B"}), 0.90, "later, weaker"),
+                Refusal(5, fs({"C"}), fs({"B"}), 0.93, "later, the closest"),
+                Refusal(6, fs({"A"}), fs({"B"}), 0.97, "inside one root: not apart"),
+                Refusal(7, fs({"A", "X"}), fs({"D"}), 0.99, "a side with a map gone")]
+    assert [(a, b, r.reason) for a, b, r in kept_apart(summary, refusals)] == [
+        ("h1", "C", "later, the closest")]

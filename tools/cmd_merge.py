@@ -233,8 +233,32 @@ def final_maps(robots: tuple[RobotInput, ...], *, quiet: bool = False) -> dict[s
     return out
 
 
-def run(config: MergeConfig, engine: Engine | None = None) -> Engine:
-    """Feed the stages and iterate; returns the engine (``engine.summary()`` is the output)."""
+@dataclass(frozen=True)
+class Refusal:
+    """A placement the rule refused between two items, by their maps at the time."""
+
+    iteration: int
+    left: frozenset[str]
+    right: frozenset[str]
+    score: float
+    reason: str
+
+
+def refusal_of(eng: Engine, ev: Any) -> Refusal | None:
+    """The engine's ``fail`` event ``ev`` as a :class:`Refusal` (None for any other event)."""
+    if ev.kind != "fail" or not ev.right or ev.score is None:
+        return None
+    try:
+        left, right = (frozenset(eng.tree.leaves(i)) for i in (ev.left, ev.right))
+    except KeyError:  # an item gone within the iteration
+        return None
+    return Refusal(ev.iteration, left, right, float(ev.score), ev.reason)
+
+
+def run(config: MergeConfig, engine: Engine | None = None,
+        refusals: list[Refusal] | None = None) -> Engine:
+    """Feed the stages and iterate; returns the engine (``engine.summary()`` is the output).
+    The placements the rule refused are appended to ``refusals`` when given."""
     eng = engine if engine is not None else Engine(config.params)
     n_stages = max(len(r.stages) for r in config.robots)
     last = final_maps(config.robots, quiet=config.quiet)
@@ -252,6 +276,8 @@ def run(config: MergeConfig, engine: Engine | None = None) -> Engine:
             for ev in eng.iterate():
                 if config.log:
                     print(ev.line(), file=sys.stderr, flush=True)
+                if refusals is not None and (refused := refusal_of(eng, ev)) is not None:
+                    refusals.append(refused)
     for _ in ticks:  # let the bar finish
         pass
     return eng
@@ -265,8 +291,10 @@ def write_globals(eng: Engine, summary: dict[str, Any], out: Path) -> list[Path]
     return [write_trinary(g, out / f"{root}.yaml") for root, g in render_roots(summary, eng.grids).items()]
 
 
-def describe(summary: dict[str, Any]) -> str:
-    """A short human-readable account of the tree."""
+def describe(summary: dict[str, Any], refusals: list[Refusal] | tuple[Refusal, ...] = ()) -> str:
+    """A short human-readable account of the tree: its roots and their maps, and
+    for every two roots that stay apart the closest call the rule refused between
+    their maps (see :func:`kept_apart`)."""
     n_maps = len(summary["maps"])
     lines = [f"{len(summary['roots'])} root(s) over {n_maps} map(s); largest holds "
              f"{summary['largest']}; {len(summary['hypotheses'])} hypotheses, "
@@ -274,13 +302,41 @@ def describe(summary: dict[str, Any]) -> str:
     for root in summary["roots"]:
         members = sorted(m for m, p in summary["maps"].items() if p["root"] == root)
         lines.append(f"  {root}: {' '.join(members)}")
+    apart = kept_apart(summary, refusals)
+    if apart:
+        lines.append("kept apart (the closest refused placement between two roots):")
+        lines += [f"  {a} | {b}: {r.score:.3f}, {r.reason}" for a, b, r in apart]
     return "\n".join(lines)
+
+
+def kept_apart(summary: dict[str, Any],
+               refusals: list[Refusal] | tuple[Refusal, ...]) -> list[tuple[str, str, Refusal]]:
+    """For every two roots of ``summary`` with a refused placement between their
+    maps: the refusal of the latest iteration that had one, the best-scoring of
+    that iteration (the closest call on the maps as they ended). Roots in
+    ``summary["roots"]`` order."""
+    root_of = {m: str(p["root"]) for m, p in summary["maps"].items()}
+    order = {r: i for i, r in enumerate(summary["roots"])}
+    best: dict[tuple[str, str], Refusal] = {}
+    for r in refusals:
+        sides = [{root_of.get(m, "") for m in side} for side in (r.left, r.right)]
+        if any(len(s) != 1 or "" in s for s in sides):
+            continue  # a side split since (a deleted merge), or unknown maps
+        a, b = sorted((sides[0].pop(), sides[1].pop()), key=lambda x: order.get(x, len(order)))
+        if a == b:
+            continue
+        old = best.get((a, b))
+        if old is None or (r.iteration, r.score) > (old.iteration, old.score):
+            best[(a, b)] = r
+    return [(a, b, r) for (a, b), r in sorted(best.items(), key=lambda kv: (order.get(kv[0][0], 0),
+                                                                            order.get(kv[0][1], 0)))]
 
 
 @cli_entry(PROG)
 def main(argv: list[str] | None = None) -> int:
     config = parse_config(argv)
-    eng = run(config)
+    refusals: list[Refusal] = []
+    eng = run(config, refusals=refusals)
     summary = eng.summary()
     if config.out is not None:
         written = write_globals(eng, summary, config.out)
@@ -289,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     if config.json:
         print_json(summary)
     else:
-        print(describe(summary))
+        print(describe(summary, refusals))
     return 0
 
 
