@@ -372,3 +372,39 @@ def test_a_wild_transform_is_refused_not_rendered(fleet):
     bad = next(r for r in page["roots"] if r["id"] == tree["roots"][0])
     assert "not rendered" in bad["error"] and page["errors"]
     assert all("image" in r for r in page["roots"] if r["id"] != bad["id"])  # the others are shown
+
+
+def test_the_page_says_why_two_roots_stay_apart():
+    # The merger publishes its recent events in the tree (items as JSON text, as
+    # node/merge_service.py does). The page keeps, for every two roots apart, the
+    # closest refusal of the latest iteration between their maps; refusals of items
+    # the tree no longer holds, inside one root, or malformed are left out.
+    tree = {"version": 1, "fleet": FLEET, "merger_id": "m1", "epoch": 1,
+            "map_versions": {"a": 1, "b": 1, "c": 1, "d": 1}, "rejected": [],
+            "roots": ["h1", "c", "d"], "largest": 2,
+            "hypotheses": [{"id": "h1", "left": "a", "right": "b", "x": 1.0, "y": 0.0, "yaw": 0.0,
+                            "score": 0.97}],
+            "maps": {"a": {"root": "h1", "x": 0.0, "y": 0.0, "yaw": 0.0},
+                     "b": {"root": "h1", "x": 1.0, "y": 0.0, "yaw": 0.0},
+                     "c": {"root": "c", "x": 0.0, "y": 0.0, "yaw": 0.0},
+                     "d": {"root": "d", "x": 0.0, "y": 0.0, "yaw": 0.0}},
+            "events": [
+                {"kind": "fail", "iteration": 3, "items": '["a", "c"]', "score": 0.99,
+                 "reason": "early: best candidate 0.990 on smaller maps"},
+                {"kind": "fail", "iteration": 7, "items": '["h1", "c"]', "score": 0.968,
+                 "reason": "ambiguous: best distinct rival 0.962 within 0.050"},
+                {"kind": "fail", "iteration": 7, "items": '["b", "c"]', "score": 0.93,
+                 "reason": "best candidate 0.930 < threshold 0.950"},
+                {"kind": "fail", "iteration": 8, "items": '["h-gone", "d"]', "score": 0.99,
+                 "reason": "a deleted hypothesis"},
+                {"kind": "fail", "iteration": 8, "items": '["a", "b"]', "score": 0.99,
+                 "reason": "inside one root"},
+                {"kind": "fail", "iteration": 9, "items": 5, "score": "x", "reason": "hostile"},
+                {"kind": "fail", "iteration": 9, "items": "[not json", "score": 0.9},
+                {"kind": "accept", "iteration": 9, "items": '["c", "d"]', "score": 0.99}]}
+    v = Viewer(ViewerModel(), fleet=FLEET)
+    _send_tree(v, tree)
+    v.pump(0.01)
+    page = json.loads(v.page_json)
+    assert [(r["left"], r["right"], r["score"]) for r in page["apart"]] == [("h1", "c", 0.968)]
+    assert page["apart"][0]["note"] == "ambiguous: rival 0.962 within 0.050"

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from remmerg.tools.apart import Refusal, kept_apart, refusal_of
 from remmerg.tools.common import (
     D_MAX_HELP,
     ArgumentParser,
@@ -233,28 +234,6 @@ def final_maps(robots: tuple[RobotInput, ...], *, quiet: bool = False) -> dict[s
     return out
 
 
-@dataclass(frozen=True)
-class Refusal:
-    """A placement the rule refused between two items, by their maps at the time."""
-
-    iteration: int
-    left: frozenset[str]
-    right: frozenset[str]
-    score: float
-    reason: str
-
-
-def refusal_of(eng: Engine, ev: Any) -> Refusal | None:
-    """The engine's ``fail`` event ``ev`` as a :class:`Refusal` (None for any other event)."""
-    if ev.kind != "fail" or not ev.right or ev.score is None:
-        return None
-    try:
-        left, right = (frozenset(eng.tree.leaves(i)) for i in (ev.left, ev.right))
-    except KeyError:  # an item gone within the iteration
-        return None
-    return Refusal(ev.iteration, left, right, float(ev.score), ev.reason)
-
-
 def run(config: MergeConfig, engine: Engine | None = None,
         refusals: list[Refusal] | None = None) -> Engine:
     """Feed the stages and iterate; returns the engine (``engine.summary()`` is the output).
@@ -307,29 +286,6 @@ def describe(summary: dict[str, Any], refusals: list[Refusal] | tuple[Refusal, .
         lines.append("kept apart (the closest refused placement between two roots):")
         lines += [f"  {a} | {b}: {r.score:.3f}, {r.reason}" for a, b, r in apart]
     return "\n".join(lines)
-
-
-def kept_apart(summary: dict[str, Any],
-               refusals: list[Refusal] | tuple[Refusal, ...]) -> list[tuple[str, str, Refusal]]:
-    """For every two roots of ``summary`` with a refused placement between their
-    maps: the refusal of the latest iteration that had one, the best-scoring of
-    that iteration (the closest call on the maps as they ended). Roots in
-    ``summary["roots"]`` order."""
-    root_of = {m: str(p["root"]) for m, p in summary["maps"].items()}
-    order = {r: i for i, r in enumerate(summary["roots"])}
-    best: dict[tuple[str, str], Refusal] = {}
-    for r in refusals:
-        sides = [{root_of.get(m, "") for m in side} for side in (r.left, r.right)]
-        if any(len(s) != 1 or "" in s for s in sides):
-            continue  # a side split since (a deleted merge), or unknown maps
-        a, b = sorted((sides[0].pop(), sides[1].pop()), key=lambda x: order.get(x, len(order)))
-        if a == b:
-            continue
-        old = best.get((a, b))
-        if old is None or (r.iteration, r.score) > (old.iteration, old.score):
-            best[(a, b)] = r
-    return [(a, b, r) for (a, b), r in sorted(best.items(), key=lambda kv: (order.get(kv[0][0], 0),
-                                                                            order.get(kv[0][1], 0)))]
 
 
 @cli_entry(PROG)

@@ -23,6 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from remmerg.tools.apart import kept_apart, refusals_from_events
 
 from remmerg.maps.grid import OccupancyGrid
 from remmerg.maps.transform import Rigid2D
@@ -221,6 +222,15 @@ def rejected_rows(rejected: list[Any], limit: int = 200) -> list[dict[str, Any]]
         row["no_overlap"] = isinstance(score, int | float) and score <= 0.0
         out.append(row)
     return out
+
+
+def apart_rows(tree: Mapping[str, Any], log: Any) -> list[dict[str, Any]]:
+    """For every two roots kept apart, the closest refused placement between their
+    maps in the merge log the page holds (:func:`remmerg.tools.apart.kept_apart`):
+    ``{"left", "right", "score", "reason", "note"}``."""
+    return [{"left": a, "right": b, "score": r.score, "reason": r.reason,
+             "note": short_reason(r.reason, width=160)}
+            for a, b, r in kept_apart(tree, refusals_from_events(log, tree))]
 
 
 class ViewerModel:
@@ -494,6 +504,7 @@ class ViewerModel:
             "roots": self._roots,
             "forest": tree_nodes(t) if self.tree is not None else [],
             "rejected": rejected_rows(rejected),
+            "apart": apart_rows(t, self.log) if self.tree is not None else [],
             "n_rejected": len(rejected),
             "n_rejected_no_overlap": sum(1 for r in rejected if r.get("score") == 0),
             "log": list(self.log),

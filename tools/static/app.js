@@ -147,6 +147,19 @@ function renderRejected(st) {
     }).join("") + `</table>`;
 }
 
+function renderApart(st) {
+  // for every two roots that stay apart, the closest placement the rule refused
+  // between their maps in the log held (the reason says why: a rival, a thin overlap...)
+  const rows = st.apart || [];
+  $("apart-count").textContent = rows.length ? `(${rows.length})` : "";
+  if (!rows.length) { $("apart").innerHTML = `<p class="empty">none</p>`; return; }
+  $("apart").innerHTML = `<table class="rej"><tr><th>root</th><th>root</th><th>closest</th></tr>` +
+    rows.map((r) => `<tr data-apart="${esc(r.left)}|${esc(r.right)}"><td class="id">${esc(r.left)}</td>` +
+      `<td class="id">${esc(r.right)}</td><td class="score high">${num(r.score, 3)}</td></tr>` +
+      `<tr class="why" title="${esc(r.reason)}"><td colspan="3">${esc(r.note || r.reason)}</td></tr>`).join("") +
+    `</table>`;
+}
+
 function eventText(e) {
   // the merger's events carry a one-line "text"; drop its "[ 12] kind" prefix (shown apart)
   if (typeof e.text === "string" && e.text) return e.text.replace(/^\[\s*\d+\]\s*\S+\s*/, "");
@@ -181,7 +194,7 @@ function render(st) {
   colours = {};
   for (const r of st.robots) colours[r.id] = r.colour;
   renderHeader(st); renderRoots(st); renderRobots(st); renderForest(st);
-  renderRejected(st); renderLog(st); renderAlive(st);
+  renderApart(st); renderRejected(st); renderLog(st); renderAlive(st);
   document.body.dataset.revision = st.revision;
   $("foot").textContent = `page revision ${st.revision}` + (st.errors.length ? ` · ${st.errors.join("; ")}` : "");
 }
