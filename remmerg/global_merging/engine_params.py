@@ -134,6 +134,9 @@ class EngineParams:
     decisive_floor: float = DEFAULT_DECISIVE_FLOOR
     min_shared_walls: float = DEFAULT_MIN_SHARED_WALLS
     slide_search: bool = True
+    #: Settle an ambiguous best part by part (acceptance.AcceptRule.flex_parts);
+    #: off: tried in session 11, docs/bench/merge.md round 13.
+    flex_parts: bool = False
     rival_mergers: tuple[str, ...] = ("hough",)
     rival_overlap: float = 0.2
     settle_cycles: bool = True
@@ -175,7 +178,7 @@ class EngineParams:
                           ambiguity_ratio=self.ambiguity_ratio,
                           decisive_floor=self.decisive_floor,
                           min_shared_walls=self.min_shared_walls,
-                          slide_search=self.slide_search,
+                          slide_search=self.slide_search, flex_parts=self.flex_parts,
                           rival_degrees=self.rival_degrees, rival_overlap=self.rival_overlap)
 
     def merge_options(self) -> MergeOptions:

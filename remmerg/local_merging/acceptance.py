@@ -116,7 +116,12 @@ class AcceptRule:
     ratio alone refuses, the rule before session 4); ``decisive_floor``: a best
     scoring at least this but under ``threshold`` is accepted when it passes every
     guard and its best distinct rival leaves at least ``ambiguity_ratio`` times its
-    disagreement (see the module doc; 0: never, the rule before session 6).
+    disagreement (see the module doc; 0: never, the rule before session 6);
+    ``flex_parts``: a best refused as ambiguous is accepted when, judged part by
+    part (:mod:`remmerg.local_merging.flex`: tiles of the second map, each with a
+    small correction of its own), it scores at least ``threshold`` and every
+    distinct rival within the margin leaves at least ``ambiguity_ratio`` times its
+    disagreement (off by default: tried in session 11, docs/bench/merge.md round 13).
     """
 
     threshold: float = DEFAULT_THRESHOLD
@@ -136,6 +141,7 @@ class AcceptRule:
     slide_metres: float = 6.0
     decisive_floor: float = DEFAULT_DECISIVE_FLOOR
     min_shared_walls: float = DEFAULT_MIN_SHARED_WALLS
+    flex_parts: bool = False
 
     @classmethod
     def thesis(cls, threshold: float = DEFAULT_THRESHOLD) -> AcceptRule:
@@ -421,11 +427,43 @@ def judge(a: OccupancyGrid, b: OccupancyGrid, result: MergeResult, rule: AcceptR
         alternatives = distinct_alternatives(pool, best.transform, best.score,
                                              best.score - 2 * rule.ambiguity, dist=dist,
                                              angle=angle)
+        if rule.flex_parts and len(alternatives) > 1:
+            settled = settle_part_by_part(a, b, alternatives, rule, options)
+            if settled:
+                note, refusal, alternatives = f"{note}; {settled}", "", ()
     if not refusal:
         note, refusal = pinned(a, b, best.transform, rule, note, evaluate=ev, score=best.score,
                                cell=cell)
     return Verdict(not refusal, best.score, rule.threshold, rival, frac, refusal, note,
                    alternatives)
+
+
+def settle_part_by_part(a: OccupancyGrid, b: OccupancyGrid,
+                        alternatives: Sequence[tuple[Rigid2D, float]], rule: AcceptRule,
+                        options: MergeOptions | None = None) -> str:
+    """Whether the part-by-part score (:func:`remmerg.local_merging.flex.flex_score`)
+    settles an ambiguous best: ``alternatives`` are the best then its distinct
+    rivals within the margin. The best must score at least ``rule.threshold`` part
+    by part, and every rival leave at least ``rule.ambiguity_ratio`` times its
+    disagreement. Returns the note for the log ("" when it does not settle)."""
+    from .flex import flex_score, tiles
+
+    ev = (options or MergeOptions()).evaluator(a, b)
+    parts = tiles(b)
+    best = flex_score(ev, alternatives[0][0], parts)
+    if best.score < rule.threshold:
+        return ""
+    worst = None
+    for t, _ in alternatives[1:]:
+        rival = flex_score(ev, t, parts)
+        ratio = (1.0 - rival.score) / max(1.0 - best.score, DISAGREEMENT_FLOOR)
+        if ratio < rule.ambiguity_ratio:
+            return ""
+        if worst is None or rival.score > worst[0]:
+            worst = (rival.score, ratio)
+    assert worst is not None
+    return (f"settled part by part: {best.score:.3f} against the rivals' best "
+            f"{worst[0]:.3f} ({worst[1]:.1f}x)")
 
 
 def _propose_here(name: str, a: OccupancyGrid, b: OccupancyGrid, rejected: Sequence[Rigid2D],

@@ -22,6 +22,7 @@ unknown cells), so padding a map with unknown cells never changes its score;
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -67,6 +68,10 @@ class EvalResult:
     #: known: 0 disagreeing cells of 20 walls is not the evidence of 0 of 2000
     #: (``remmerg.local_merging.acceptance.shared_walls``).
     compared: tuple[int, int, int, int] = (0, 0, 0, 0)
+    #: Of those cells, how many are similar (the four similarities' numerators):
+    #: what pools the evaluations of several parts of a map into one score
+    #: (:mod:`remmerg.local_merging.flex`).
+    similar: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     def as_dict(self) -> dict[str, float | int]:
         return {"score": self.score, "s_occ": self.s_occ, "s_free": self.s_free,
@@ -265,13 +270,29 @@ class PairEvaluator:
         self._a = _Masks(_padded(a_occ, m), _padded(a_free, m), self.d_max)
         self._a_bbox = mask_bbox(self._a.known.view(bool))
         self._a_known = int(np.count_nonzero(self._a.known))
+        self._set_b(b)
+
+    def _set_b(self, b: OccupancyGrid) -> None:
         b_occ, b_free = _grid_masks(b)
         # b as one uint8 code array: warped once per transform, natively by OpenCV.
         code = b_free.view(np.uint8) * np.uint8(_CODE_FREE) + b_occ.view(np.uint8) * np.uint8(_CODE_OCC)
+        self.b = b
         self._b_code = code
         self._b_bbox = mask_bbox(code != 0)
         scale = (b.resolution / self.resolution) ** 2
         self._b_known = int(np.count_nonzero(code) * scale)
+
+    def with_b(self, b: OccupancyGrid) -> PairEvaluator:
+        """This evaluator for another second map ``b`` of the first one's
+        resolution relation (e.g. a part of the second map): the first map's side,
+        its resampling and masks, is shared, not computed again."""
+        if not isinstance(b, OccupancyGrid):
+            raise MapFormatError("evalim takes two OccupancyGrid maps")
+        if abs(b.resolution - self.b.resolution) > 1e-12 * self.b.resolution:
+            raise ValueError("with_b needs a map of the same resolution as the evaluator's b")
+        other = copy.copy(self)
+        other._set_b(b)
+        return other
 
     def _window(self, transform: Rigid2D) -> tuple[int, int, int, int] | None:
         """Canvas window (r0, c0, r1, c1) covering overlap of both known boxes + margin."""
@@ -320,7 +341,9 @@ class PairEvaluator:
         s_free = 0.5 * (free_ab + free_ba)
         score = self.w_occ * s_occ + (1.0 - self.w_occ) * s_free
         return EvalResult(float(score), float(s_occ), float(s_free), overlap,
-                          compared=(n_oab, n_oba, n_fab, n_fba))
+                          compared=(n_oab, n_oba, n_fab, n_fba),
+                          similar=(occ_ab * n_oab, occ_ba * n_oba, free_ab * n_fab,
+                                   free_ba * n_fba))
 
 
 def evalim(
