@@ -15,8 +15,10 @@ placed by the transform under test, corrected by the best of small shifts (up to
 and the four similarities of EvaLIM are pooled over the tiles' cells. Drift is
 absorbed where the placement is right; where it is wrong, the tiles that carry the
 place's unique structure (a door, a corridor's end, a room) stay wrong, since a few
-cells cannot turn one bay into the next. Used by the acceptance rule to settle a
-best that a rival makes ambiguous (:func:`remmerg.local_merging.acceptance.judge`).
+cells cannot turn one bay into the next. The acceptance rule can use it to settle
+a best that a rival makes ambiguous (``AcceptRule.flex_parts``, off by default: on
+the dev fleets it took right merges and once a gross-wrong one; docs/bench/merge.md
+round 13).
 """
 
 from __future__ import annotations
