@@ -276,14 +276,12 @@ def quality(args: argparse.Namespace) -> list[FleetResult]:
                   f"near {r.near}, loop-closed {r.by_loop}, refused right {r.refused_right}, {r.seconds:.1f} s",
                   file=sys.stderr, flush=True)
     # The decidable ceiling is of the final maps: measured once per fleet.
-    measured = {(r.world, r.seed): r for r in out if r.decidable >= 0}
-    for r in out:
-        if r.decidable < 0 and (m := measured.get((r.world, r.seed))):
-            r.decidable, r.undecidable = m.decidable, m.undecidable
-    measured = {(r.world, r.seed): r for r in out if r.fleet_decidable >= 0}
-    for r in out:
-        if r.fleet_decidable < 0 and (m := measured.get((r.world, r.seed))):
-            r.fleet_decidable, r.fleet_undecidable = m.fleet_decidable, m.fleet_undecidable
+    for size, why in (("decidable", "undecidable"), ("fleet_decidable", "fleet_undecidable")):
+        measured = {(r.world, r.seed): r for r in out if getattr(r, size) >= 0}
+        for r in out:
+            if getattr(r, size) < 0 and (m := measured.get((r.world, r.seed))):
+                setattr(r, size, getattr(m, size))
+                setattr(r, why, getattr(m, why))
     return out
 
 
